@@ -1,0 +1,37 @@
+"""Prints a model's parameter count and, with --keys, its upstream PyTorch names and shapes.
+
+  python -m experiments.model_info --model dit --preset cosmos_2b [--keys]
+
+Nothing is allocated: shapes come from ``jax.eval_shape``.
+"""
+
+import math
+
+from absl import app, flags
+
+from d4m_jax.export import upstream_names
+from d4m_jax.models import dit, dit_config
+
+_MODEL = flags.DEFINE_enum("model", "dit", ["dit"], "Which model family.")
+_PRESET = flags.DEFINE_string("preset", "cosmos_2b", f"One of {sorted(dit_config.PRESETS)}.")
+_KEYS = flags.DEFINE_bool("keys", False, "List every parameter as `name shape`, upstream naming.")
+
+
+def main(argv):
+  del argv
+  cfg = dit_config.get_preset(_PRESET.value)
+  _, abstract = dit.init_abstract(cfg)
+  n = dit.param_count(abstract)
+  mappings = upstream_names.dit_mappings(cfg)
+  # The mapping must cover exactly our parameters; a mismatch is a bug worth failing loudly on.
+  mapped = sum(math.prod(m.upstream_shape) for m in mappings)
+  if mapped != n:
+    raise SystemExit(f"internal error: mapped {mapped:,} parameters, model has {n:,}")
+  print(f"{_MODEL.value} {_PRESET.value}: {n:,} parameters ({len(mappings)} tensors)")
+  if _KEYS.value:
+    for m in mappings:
+      print(f"{upstream_names.PREFIX}{m.upstream} {m.upstream_shape}")
+
+
+if __name__ == "__main__":
+  app.run(main)
