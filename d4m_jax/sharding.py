@@ -72,7 +72,7 @@ DEFAULT_RULES: Rules = (
   (MLP, TENSOR_AXIS),
   (HEADS, TENSOR_AXIS),
   (KV, None),
-  (CONTEXT_EMBED, None),
+  (CONTEXT_EMBED, (FSDP_AXIS, CONTEXT_AXIS)),
   (LORA, None),
   (PATCH_IN, None),
   (PATCH_OUT, None),

@@ -27,3 +27,15 @@ def pytest_collection_modifyitems(config, items):
   for item in items:
     if "gpu" in item.keywords:
       item.add_marker(skip_gpu)
+
+
+def pytest_configure(config):
+  # Tests build the same jitted programs many times (each trainer run, each env); XLA's
+  # persistent cache keys on the HLO, so repeats within a run load instead of recompiling.
+  import tempfile
+
+  import jax
+
+  cache = os.environ.get("D4M_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "d4m_jax_test_cache"))
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
