@@ -8,11 +8,9 @@ directory under ``runs/adapt/`` is created; with one, training resumes from its 
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import os
 
-import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -25,6 +23,7 @@ from d4m_jax.training import train_state as ts_lib
 from d4m_jax.training import train_step as step_lib
 from d4m_jax.training import trainer
 from d4m_jax.training import world_model_loss as wml
+from experiments import runtime
 
 _CONFIG = config_flags.DEFINE_config_file(
   "config", os.path.join(os.path.dirname(__file__), "configs", "adapt.py"), "Experiment config."
@@ -66,7 +65,9 @@ def build(config):
   else:
     raise ValueError(f"config.data.kind must be 'synthetic' or 'shards', got {d.kind!r}")
   mesh = shd.make_mesh(shd.MeshConfig(**config.mesh.to_dict()))
-  return model_cfg, optim_cfg, loss_cfg, dataset, mesh, shd.DEFAULT_RULES
+  rules = tuple((name, tuple(axes) if isinstance(axes, list) else axes)
+                for name, axes in config.sharding_rules)
+  return model_cfg, optim_cfg, loss_cfg, dataset, mesh, rules
 
 
 def run(config, workdir: str, log_fn=None) -> dict:
@@ -102,9 +103,7 @@ def run(config, workdir: str, log_fn=None) -> dict:
 
 def main(argv):
   del argv
-  jax.config.update("jax_threefry_partitionable", True)
-  # orbax logs every file operation at INFO; progress lines go to stdout instead.
-  logging.set_verbosity(logging.WARNING)
+  runtime.setup()
   workdir = _WORKDIR.value or os.path.join(
     "runs", "adapt", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
   )

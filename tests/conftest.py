@@ -39,3 +39,6 @@ def pytest_configure(config):
   cache = os.environ.get("D4M_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "d4m_jax_test_cache"))
   jax.config.update("jax_compilation_cache_dir", cache)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  # Entry points that tests run as subprocesses read the same settings from the environment.
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"

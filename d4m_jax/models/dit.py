@@ -24,6 +24,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax.ad_checkpoint import checkpoint_name
 
 from d4m_jax import sharding as shd
 from d4m_jax.layers.attention import QKV_NAMES, ATTN_OUT_NAME, Attention
@@ -33,6 +34,8 @@ from d4m_jax.layers.patchify import patchify, unpatchify
 from d4m_jax.models.dit_config import DiTConfig
 
 _CUDNN_FWD = "dot_product_attention_fwd_wrapper"  # cuDNN flash-attention forward primitive
+RESIDUAL_NAME = "residual"  # checkpoint_name of the residual stream after each sublayer
+MLP_HIDDEN_NAME = "mlp_hidden"  # checkpoint_name of the MLP's pre-GELU [S, 4D] activation
 
 
 def remat_policy(name: str):
@@ -45,6 +48,11 @@ def remat_policy(name: str):
     XLA path's ``attn_out``) and recompute the rest. At video lengths attention is ~2/3 of the
     block FLOPs, so this avoids the expensive recompute for the memory of one [S, D] tensor.
   * ``save_attention_qkv``: additionally keep post-RoPE q, k, v (no projection recompute).
+  * ``save_attention_residual``: attention outputs plus the residual stream after each
+    sublayer, so the backward pass needs no output-projection / MLP-out recompute.
+  * ``save_attention_qkv_residual``: both of the above.
+  * ``save_attention_mlp``: attention outputs plus the MLP's [S, 4D] pre-GELU activation (no
+    recompute of the largest matmul, for 4·S·D bf16 bytes per block).
   """
   if name == "none":
     return None
@@ -52,9 +60,16 @@ def remat_policy(name: str):
     return jax.checkpoint_policies.nothing_saveable
   if name == "dots":
     return jax.checkpoint_policies.dots_with_no_batch_dims_saveable
-  names = (ATTN_OUT_NAME,) + (QKV_NAMES if name == "save_attention_qkv" else ())
-  if name not in ("save_attention", "save_attention_qkv"):
+  extra = {
+    "save_attention": (),
+    "save_attention_qkv": QKV_NAMES,
+    "save_attention_residual": (RESIDUAL_NAME,),
+    "save_attention_qkv_residual": QKV_NAMES + (RESIDUAL_NAME,),
+    "save_attention_mlp": (MLP_HIDDEN_NAME,),
+  }
+  if name not in extra:
     raise ValueError(f"unknown remat policy {name!r}")
+  names = (ATTN_OUT_NAME,) + extra[name]
 
   def save_cudnn(prim, *_, **__):
     return str(prim) == _CUDNN_FWD
@@ -88,6 +103,7 @@ class MLP(nnx.Module):
 
   def __call__(self, x: jax.Array) -> jax.Array:
     h = shd.constrain(self.layer1(x), (shd.BATCH, shd.LENGTH, shd.ACT_MLP))
+    h = checkpoint_name(h, MLP_HIDDEN_NAME)
     return self.layer2(jax.nn.gelu(h, approximate=False))
 
 
@@ -118,7 +134,8 @@ class Block(nnx.Module):
       h = _modulate(x, shift, scale, self.eps).reshape(b, t * p, d)
       h = shd.constrain(h, (shd.BATCH, shd.LENGTH, shd.ACT_EMBED))
       out = fn(h).reshape(b, t, p, d)
-      return shd.constrain(x + gate * out, (shd.BATCH, shd.TIME, None, shd.ACT_EMBED))
+      x = shd.constrain(x + gate * out, (shd.BATCH, shd.TIME, None, shd.ACT_EMBED))
+      return checkpoint_name(x, RESIDUAL_NAME)
 
     x = sublayer(x, self.adaln_modulation_self_attn, lambda h: self.self_attn(h, rope=rope))
     x = sublayer(x, self.adaln_modulation_cross_attn, lambda h: self.cross_attn(h, context=text))

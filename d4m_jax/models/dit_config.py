@@ -18,7 +18,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-RematPolicy = Literal["none", "full", "dots", "save_attention", "save_attention_qkv"]
+RematPolicy = Literal[
+  "none", "full", "dots", "save_attention", "save_attention_qkv", "save_attention_residual",
+  "save_attention_qkv_residual", "save_attention_mlp",
+]
 AttentionImpl = Literal["auto", "xla", "cudnn"]
 ContextParallel = Literal["ulysses", "allgather"]
 

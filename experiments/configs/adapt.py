@@ -16,6 +16,8 @@ Variants:
 
 import ml_collections
 
+from d4m_jax import sharding as shd
+
 
 def _base() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
@@ -52,6 +54,9 @@ def _base() -> ml_collections.ConfigDict:
   c.mesh.fsdp = -1  # the rest of the devices
   c.mesh.context = 1
   c.mesh.tensor = 1
+  # Logical -> mesh axis rules (d4m_jax.sharding): [logical name, mesh axis | [axes] | None].
+  c.sharding_rules = [[name, list(axes) if isinstance(axes, tuple) else axes]
+                      for name, axes in shd.DEFAULT_RULES]
 
   c.trainer = ml_collections.ConfigDict()
   c.trainer.num_steps = 20
@@ -88,7 +93,7 @@ def get_config(variant: str = "cpu") -> ml_collections.ConfigDict:
     c.optim.overrides.mu_dtype = ""  # fp32 moments, as upstream
     c.loss.noise = "log_normal"
     c.data.kind = "shards"
-    c.data.batch_size = 4 if variant == "cosmos_2b" else 4
+    c.data.batch_size = 4  # 1 clip per data-parallel rank: 8 GPUs / CP 2 (2B), 32 / CP 8 (14B)
     c.data.frames, c.data.height, c.data.width = 24, 54, 96
     c.data.text_tokens = 512
     c.mesh.context = 2 if variant == "cosmos_2b" else 8

@@ -153,13 +153,14 @@ def test_scan_equals_unrolled_and_remat_keeps_gradients():
     return jnp.mean(dit.apply(graphdef, params, *args).astype(jnp.float32) ** 2)
 
   results = {}
-  for scan in (True, False):
-    for remat in ("none", "full", "save_attention"):
-      g = nnx.graphdef(nnx.merge(graphdef, params))
-      model = nnx.merge(graphdef, params)
-      model.cfg = cfg.replace(scan_blocks=scan, remat_policy=remat)
-      g, p = nnx.split(model)
-      results[(scan, remat)] = jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, g)
+  policies = ("none", "full", "dots", "save_attention", "save_attention_qkv_residual",
+              "save_attention_mlp")
+  cases = [(True, r) for r in policies] + [(False, "none"), (False, "full")]
+  for scan, remat in cases:
+    model = nnx.merge(graphdef, params)
+    model.cfg = cfg.replace(scan_blocks=scan, remat_policy=remat)
+    g, p = nnx.split(model)
+    results[(scan, remat)] = jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, g)
   ref_val, ref_grad = results[(True, "none")]
   for key, (val, grad) in results.items():
     np.testing.assert_allclose(val, ref_val, rtol=1e-5, err_msg=str(key))
