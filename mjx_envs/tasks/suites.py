@@ -1,0 +1,99 @@
+"""The shipped suites: task order, step limits, file locations, parsed problems and scenes.
+
+Task order is LIBERO's benchmark order (`libero_suite_task_map.py`, libero.md section 1); task names
+are LIBERO's BDDL file names without `.bddl`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+from mjx_envs.bddl import ProblemSpec, parse_bddl_file
+from mjx_envs.tasks.scene import Scene, cached_scene
+
+BDDL_DIR = os.path.join(os.path.dirname(__file__), "bddl_files")
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+  """A task suite.
+
+  Attributes:
+    name: e.g. `libero_spatial`.
+    tasks: task names in benchmark order.
+    max_episode_steps: policy steps allowed per episode (OpenVLA's limits; libero.md 6.2).
+  """
+
+  name: str
+  tasks: tuple[str, ...]
+  max_episode_steps: int
+
+
+def _spatial(stem: str) -> str:
+  return f"pick_up_the_black_bowl_{stem}_and_place_it_on_the_plate"
+
+
+def _object(item: str) -> str:
+  return f"pick_up_the_{item}_and_place_it_in_the_basket"
+
+
+SUITES: dict[str, Suite] = {
+  "libero_spatial": Suite("libero_spatial", tuple(_spatial(s) for s in (
+    "between_the_plate_and_the_ramekin",
+    "next_to_the_ramekin",
+    "from_table_center",
+    "on_the_cookie_box",
+    "in_the_top_drawer_of_the_wooden_cabinet",
+    "on_the_ramekin",
+    "next_to_the_cookie_box",
+    "on_the_stove",
+    "next_to_the_plate",
+    "on_the_wooden_cabinet",
+  )), 220),
+  "libero_object": Suite("libero_object", tuple(_object(s) for s in (
+    "alphabet_soup",
+    "cream_cheese",
+    "salad_dressing",
+    "bbq_sauce",
+    "ketchup",
+    "tomato_sauce",
+    "butter",
+    "milk",
+    "chocolate_pudding",
+    "orange_juice",
+  )), 280),
+}
+
+
+def bddl_path(suite: str, task: str) -> str:
+  return os.path.join(BDDL_DIR, suite, f"{task}.bddl")
+
+
+def get_suite(suite: str) -> Suite:
+  if suite not in SUITES:
+    raise KeyError(f"unknown suite {suite!r}; shipped suites: {sorted(SUITES)}")
+  return SUITES[suite]
+
+
+@functools.lru_cache(maxsize=None)
+def problems(suite: str) -> tuple[ProblemSpec, ...]:
+  """Parsed problems of a suite, in task order."""
+  return tuple(parse_bddl_file(bddl_path(suite, t)) for t in get_suite(suite).tasks)
+
+
+def problem(suite: str, task: str) -> ProblemSpec:
+  s = get_suite(suite)
+  if task not in s.tasks:
+    raise KeyError(f"unknown task {task!r} in {suite}; tasks: {list(s.tasks)}")
+  return problems(suite)[s.tasks.index(task)]
+
+
+def scene(suite: str, task: str) -> Scene:
+  """The compiled scene of a task; tasks with the same structure share one (cached) scene.
+
+  The whole suite's problems are passed as siblings, so the shared model keeps the contacts every
+  task needs and does not depend on which task is built first.
+  """
+  return cached_scene(problem(suite, task), problems(suite))
