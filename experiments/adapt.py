@@ -16,6 +16,8 @@ from ml_collections import config_flags
 
 from d4m_jax import sharding as shd
 from d4m_jax.data import latent_shards, synthetic
+from d4m_jax.data import loader as loader_lib
+from d4m_jax.export import checkpoints as export_ckpt
 from d4m_jax.models import dit, dit_config
 from d4m_jax.training import ema as ema_lib
 from d4m_jax.training import optimizer as optim_lib
@@ -25,10 +27,7 @@ from d4m_jax.training import trainer
 from d4m_jax.training import world_model_loss as wml
 from experiments import runtime
 
-_CONFIG = config_flags.DEFINE_config_file(
-  "config", os.path.join(os.path.dirname(__file__), "configs", "adapt.py"), "Experiment config."
-)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (resumes if it has checkpoints).")
+BATCH_LOGICAL = {"latent": (shd.BATCH, shd.TIME), "text": (shd.BATCH,)}
 
 
 def _clean(d) -> dict:
@@ -47,6 +46,9 @@ def build(config):
     max_condition_frames=config.loss.max_condition_frames,
   )
   d = config.data
+  mesh = shd.make_mesh(shd.MeshConfig(**config.mesh.to_dict()))
+  rules = tuple((name, tuple(axes) if isinstance(axes, list) else axes)
+                for name, axes in config.sharding_rules)
   if d.kind == "synthetic":
     dataset = synthetic.SyntheticLatentVideos(
       batch_size=d.batch_size, frames=d.frames, height=d.height, width=d.width,
@@ -56,17 +58,22 @@ def build(config):
   elif d.kind == "shards":
     if not d.path:
       raise ValueError("config.data.kind='shards' needs config.data.path")
-    dataset = latent_shards.LatentShardDataset(d.path, d.batch_size, d.text_tokens, seed=d.seed)
-    if dataset.text_dim != model_cfg.crossattn_emb_channels:
+    shards = latent_shards.LatentShardDataset(d.path, d.batch_size, d.text_tokens, seed=d.seed)
+    if shards.text_dim != model_cfg.crossattn_emb_channels:
       raise ValueError(
-        f"{d.path}: text width {dataset.text_dim} != model crossattn_emb_channels "
+        f"{d.path}: text width {shards.text_dim} != model crossattn_emb_channels "
         f"{model_cfg.crossattn_emb_channels}"
       )
+    if shards.clip_shape[-1] != model_cfg.in_channels:
+      raise ValueError(f"{d.path}: latent channels {shards.clip_shape[-1]} != model in_channels "
+                       f"{model_cfg.in_channels}")
+    # Epoch-shuffled global batches, sharded over the mesh and prefetched in the background.
+    dataset = loader_lib.EpochLoader(
+      shards, d.batch_size, seed=d.seed, mesh=mesh, rules=rules, batch_logical=BATCH_LOGICAL,
+      prefetch=d.prefetch,
+    )
   else:
     raise ValueError(f"config.data.kind must be 'synthetic' or 'shards', got {d.kind!r}")
-  mesh = shd.make_mesh(shd.MeshConfig(**config.mesh.to_dict()))
-  rules = tuple((name, tuple(axes) if isinstance(axes, list) else axes)
-                for name, axes in config.sharding_rules)
   return model_cfg, optim_cfg, loss_cfg, dataset, mesh, rules
 
 
@@ -84,33 +91,50 @@ def run(config, workdir: str, log_fn=None) -> dict:
   loss_fn = lambda params, batch, rng: wml.world_model_loss(params, graphdef, batch, rng, loss_cfg)
   gamma = ema_lib.ema_gamma(config.ema.rate) if config.ema.enabled else None
   step_fn = step_lib.make_train_step(loss_fn, optimizer, gamma)
-  return trainer.train(
-    workdir=workdir,
-    config=trainer.TrainerConfig(**config.trainer.to_dict()),
-    mesh=mesh,
-    rules=rules,
-    init_fn=init_fn,
-    optimizer=optimizer,
-    step_fn=step_fn,
-    dataset=dataset,
-    batch_logical={"latent": (shd.BATCH, shd.TIME), "text": (shd.BATCH,)},
-    config_dict=config.to_dict(),
-    eval_fn=lambda params, batch: wml.eval_loss(params, graphdef, batch, loss_cfg),
-    eval_batch=dataset.batch(2**31 - 1),  # a fixed batch no training step draws (synthetic)
-    log_fn=log_fn,
+  init_from = config.model.get("init_from", "")
+  init_params_from = (lambda ab: export_ckpt.restore_params(init_from, ab)) if init_from else None
+  try:
+    return trainer.train(
+      workdir=workdir,
+      config=trainer.TrainerConfig(**config.trainer.to_dict()),
+      mesh=mesh,
+      rules=rules,
+      init_fn=init_fn,
+      init_params_from=init_params_from,
+      optimizer=optimizer,
+      step_fn=step_fn,
+      dataset=dataset,
+      batch_logical=BATCH_LOGICAL,
+      config_dict=config.to_dict(),
+      eval_fn=lambda params, batch: wml.eval_loss(params, graphdef, batch, loss_cfg),
+      eval_batch=dataset.batch(2**31 - 1),  # a fixed batch no training step draws (synthetic)
+      log_fn=log_fn,
+    )
+  finally:
+    if hasattr(dataset, "close"):  # stops the loader's prefetch thread
+      dataset.close()
+
+
+def define_flags() -> None:
+  """Registers --config and --workdir, only when run as a program: other entry points (and the
+  test process, which imports several of them) define flags of the same names."""
+  config_flags.DEFINE_config_file(
+    "config", os.path.join(os.path.dirname(__file__), "configs", "adapt.py"), "Experiment config."
   )
+  flags.DEFINE_string("workdir", None, "Run directory (resumes if it has checkpoints).")
 
 
 def main(argv):
   del argv
   runtime.setup()
-  workdir = _WORKDIR.value or os.path.join(
+  workdir = flags.FLAGS.workdir or os.path.join(
     "runs", "adapt", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
   )
   print(f"workdir {os.path.abspath(workdir)}", flush=True)
-  metrics = run(_CONFIG.value, workdir, log_fn=lambda s: print(s, flush=True))
+  metrics = run(flags.FLAGS.config, workdir, log_fn=lambda s: print(s, flush=True))
   print(f"done: {metrics}", flush=True)
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

@@ -30,19 +30,24 @@ from d4m_jax.training import train_state as ts_lib
 from d4m_jax.training import train_step as step_lib
 from d4m_jax.training import world_model_loss as wml
 
-_PRESET = flags.DEFINE_string("preset", "cosmos_2b", "DiT preset.")
-_REMAT = flags.DEFINE_list("remat", ["save_attention_qkv", "save_attention", "full"], "Policies.")
-_BATCH = flags.DEFINE_integer("batch", 1, "Global batch.")
-_FRAMES = flags.DEFINE_integer("frames", 24, "Latent frames T.")
-_HEIGHT = flags.DEFINE_integer("height", 54, "Latent height H.")
-_WIDTH = flags.DEFINE_integer("width", 96, "Latent width W.")
-_TEXT = flags.DEFINE_integer("text_tokens", 512, "Text tokens X.")
-_STEPS = flags.DEFINE_integer("steps", 5, "Timed steps per policy (after 2 warm-up steps).")
-_ATTN = flags.DEFINE_string("attention", "auto", "auto | xla | cudnn.")
-_PEAK = flags.DEFINE_float("peak_tflops", 989.0, "Spec peak for MFU (H100 SXM bf16 dense).")
-_BUDGET = flags.DEFINE_float("budget_s", 540.0, "Stop starting new policies after this long.")
-_MU = flags.DEFINE_string("mu_dtype", "", "Adam first-moment dtype ('' = fp32, or bfloat16).")
-_PROFILE = flags.DEFINE_bool("profile", False, "Trace 2 steps of each policy; print top kernels.")
+
+def define_flags() -> None:
+  """Registers the flags; only when run as a program, since other entry points (and the
+  test process, which imports several of them) define flags of the same names."""
+  flags.DEFINE_string("preset", "cosmos_2b", "DiT preset.")
+  flags.DEFINE_list("remat", ["save_attention_qkv", "save_attention", "full"], "Policies.")
+  flags.DEFINE_integer("batch", 1, "Global batch.")
+  flags.DEFINE_integer("frames", 24, "Latent frames T.")
+  flags.DEFINE_integer("height", 54, "Latent height H.")
+  flags.DEFINE_integer("width", 96, "Latent width W.")
+  flags.DEFINE_integer("text_tokens", 512, "Text tokens X.")
+  flags.DEFINE_integer("steps", 5, "Timed steps per policy (after 2 warm-up steps).")
+  flags.DEFINE_string("attention", "auto", "auto | xla | cudnn.")
+  flags.DEFINE_float("peak_tflops", 989.0, "Spec peak for MFU (H100 SXM bf16 dense).")
+  flags.DEFINE_float("budget_s", 540.0, "Stop starting new policies after this long.")
+  flags.DEFINE_string("mu_dtype", "", "Adam first-moment dtype ('' = fp32, or bfloat16).")
+  flags.DEFINE_bool("profile", False, "Trace 2 steps of each policy; print top kernels.")
+
 
 _PROFILED: list[str] = []  # profile only the first policy that runs
 ACHIEVABLE_TFLOPS = 790.0  # measured 8192^3 bf16 matmul on this workplace's H100s
@@ -55,10 +60,10 @@ def model_flops(cfg: dit_config.DiTConfig, n_params: int, tokens: int, text_toke
 
 
 def bench_policy(remat: str, log) -> dict:
-  cfg = dit_config.get_preset(_PRESET.value, remat_policy=remat, attention_impl=_ATTN.value)
+  cfg = dit_config.get_preset(flags.FLAGS.preset, remat_policy=remat, attention_impl=flags.FLAGS.attention)
   graphdef, abstract = dit.init_abstract(cfg)
   n_params = dit.param_count(abstract)
-  tx = optim_lib.make_optimizer(optim_lib.preset("v2w_2b", mu_dtype=_MU.value or None))
+  tx = optim_lib.make_optimizer(optim_lib.preset("v2w_2b", mu_dtype=flags.FLAGS.mu_dtype or None))
   init_fn = ts_lib.make_init_fn(lambda r: dit.DiT(cfg, rngs=r), tx, use_ema=True)
   loss_cfg = wml.WorldModelLossConfig()
   loss_fn = lambda p, b, r: wml.world_model_loss(p, graphdef, b, r, loss_cfg)
@@ -66,8 +71,8 @@ def bench_policy(remat: str, log) -> dict:
   mesh = shd.make_mesh(shd.MeshConfig(fsdp=-1))
   rules = shd.DEFAULT_RULES
   state, shardings, _ = ts_lib.create_train_state(init_fn, tx, jax.random.key(0), mesh, rules)
-  b, t, h, w = _BATCH.value, _FRAMES.value, _HEIGHT.value, _WIDTH.value
-  shapes = {"latent": (b, t, h, w, cfg.in_channels), "text": (b, _TEXT.value, cfg.crossattn_emb_channels)}
+  b, t, h, w = flags.FLAGS.batch, flags.FLAGS.frames, flags.FLAGS.height, flags.FLAGS.width
+  shapes = {"latent": (b, t, h, w, cfg.in_channels), "text": (b, flags.FLAGS.text_tokens, cfg.crossattn_emb_channels)}
   bs = step_lib.batch_sharding({"latent": (shd.BATCH, shd.TIME)}, mesh, rules, shapes)
   rng = np.random.default_rng(0)
   batch = {k: jax.device_put(rng.standard_normal(s).astype(np.float32), bs[k]) for k, s in shapes.items()}
@@ -80,17 +85,17 @@ def bench_policy(remat: str, log) -> dict:
     state, metrics = compiled(state, batch, jax.random.key(1))
   jax.block_until_ready(metrics)
   times = []
-  for _ in range(_STEPS.value):
+  for _ in range(flags.FLAGS.steps):
     t0 = time.perf_counter()
     state, metrics = compiled(state, batch, jax.random.key(1))
     jax.block_until_ready(metrics["train/loss"])
     times.append(time.perf_counter() - t0)
   step_s = float(np.median(times))
-  if _PROFILE.value and not _PROFILED:
+  if flags.FLAGS.profile and not _PROFILED:
     state = profile_steps(compiled, state, batch, log)
     _PROFILED.append(remat)
   tokens = t // cfg.patch_temporal * (h // cfg.patch_spatial) * (w // cfg.patch_spatial)
-  flops = b * model_flops(cfg, n_params, tokens, _TEXT.value)
+  flops = b * model_flops(cfg, n_params, tokens, flags.FLAGS.text_tokens)
   n_dev = len(jax.devices())
   stats = jax.devices()[0].memory_stats() or {}
   out = {
@@ -101,7 +106,7 @@ def bench_policy(remat: str, log) -> dict:
     "spread_s": float(np.max(times) - np.min(times)),
     "tokens_per_s": b * tokens / step_s,
     "tflops_per_dev": flops / step_s / n_dev / 1e12,
-    "mfu": flops / step_s / n_dev / (_PEAK.value * 1e12),
+    "mfu": flops / step_s / n_dev / (flags.FLAGS.peak_tflops * 1e12),
     "peak_gib": stats.get("peak_bytes_in_use", float("nan")) / 2**30,
     "temp_gib": (mem.temp_size_in_bytes / 2**30) if mem is not None else float("nan"),
     "compile_s": compile_s,
@@ -164,8 +169,8 @@ def main(argv):
   print(f"device: {dev.device_kind} x{len(jax.devices())} ({jax.default_backend()}), jax {jax.__version__}")
   start = time.perf_counter()
   rows = []
-  for remat in _REMAT.value:
-    if time.perf_counter() - start > _BUDGET.value:
+  for remat in flags.FLAGS.remat:
+    if time.perf_counter() - start > flags.FLAGS.budget_s:
       rows.append({"remat": remat, "error": "skipped (time budget)"})
       continue
     try:
@@ -177,8 +182,8 @@ def main(argv):
     print(row, flush=True)
     jax.clear_caches()
   print()
-  print(f"{_PRESET.value}, batch {_BATCH.value}, latent {_FRAMES.value}x{_HEIGHT.value}x{_WIDTH.value}, "
-        f"{_TEXT.value} text tokens, attention={_ATTN.value}")
+  print(f"{flags.FLAGS.preset}, batch {flags.FLAGS.batch}, latent {flags.FLAGS.frames}x{flags.FLAGS.height}x{flags.FLAGS.width}, "
+        f"{flags.FLAGS.text_tokens} text tokens, attention={flags.FLAGS.attention}")
   print("| remat | step (s) | spread (s) | tokens/s | TFLOP/s/dev | MFU (989) | MFU (790) | peak GiB | compile (s) |")
   print("|---|---|---|---|---|---|---|---|---|")
   for r in rows:
@@ -193,4 +198,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

@@ -1,17 +1,21 @@
 """Process set-up shared by the experiment entry points."""
 
-import os
-
 import jax
 from absl import logging
 
+from d4m_jax import distributed
 
-def setup() -> None:
-  """Multi-host init (when launched with D4M_DISTRIBUTED=1), RNG and logging defaults."""
-  if os.environ.get("D4M_DISTRIBUTED") == "1":
-    # Reads the coordinator / process ids from SLURM, Open MPI or the JAX_* variables.
-    jax.distributed.initialize()
+
+def setup() -> distributed.ProcessLayout:
+  """Multi-controller init (SLURM / Kubernetes / launch/local.sh env), RNG and logging defaults.
+
+  Returns:
+    The process layout joined (``source == "single"`` for a one-process run).
+  """
+  # Before anything touches a device; a no-op for one process (d4m_jax/distributed.py).
+  layout = distributed.initialize()
   # Random bits that shard like the arrays they fill: no all-gathers for noise under FSDP/CP.
   jax.config.update("jax_threefry_partitionable", True)
   # orbax logs every file operation at INFO; progress lines go to stdout instead.
   logging.set_verbosity(logging.WARNING)
+  return layout

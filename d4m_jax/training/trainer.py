@@ -57,16 +57,23 @@ class TrainerConfig:
 
 
 def to_global(batch: Mapping[str, np.ndarray], shardings: Mapping[str, Any]) -> dict[str, jax.Array]:
-  """Places a host batch on the mesh (each process contributes its slice of the global batch)."""
+  """Places a batch on the mesh.
+
+  Host arrays are the *global* batch (every process computes the same one, as the ``batch(step)``
+  sources do); each process copies only the blocks its own devices hold. Slicing by index rather
+  than splitting rows per process keeps this right when a process holds part of a row (one
+  process per GPU with context parallelism) or a replicated batch.
+  """
   out = {}
   for k, v in batch.items():
     sharding = shardings[k]
-    if jax.process_count() == 1:
+    if isinstance(v, jax.Array):  # already a global array (d4m_jax.data.loader.EpochLoader)
+      out[k] = v if v.sharding == sharding else jax.device_put(v, sharding)
+    elif jax.process_count() == 1:
       out[k] = jax.device_put(v, sharding)
     else:
-      n, i = jax.process_count(), jax.process_index()
-      local = np.array_split(v, n)[i]
-      out[k] = jax.make_array_from_process_local_data(sharding, local, v.shape)
+      v = np.asarray(v)
+      out[k] = jax.make_array_from_callback(v.shape, sharding, lambda idx, v=v: v[idx])
   return out
 
 
@@ -125,6 +132,9 @@ def train(
   if latest is not None:
     del state
     state = ckpt.restore(latest, abstract)
+    data_state = ckpt.restore_metadata(latest).get("data")
+    if data_state is not None and hasattr(dataset, "restore"):
+      dataset.restore(data_state, latest)  # continue the saved epoch order exactly
     log(f"resumed from {ckpt.directory} at step {latest}")
   elif init_params_from is not None:
     params = init_params_from(abstract.params)
@@ -188,7 +198,8 @@ def train(
         writer.write(done, host)
         last = dict(host, step=done)
       if save_now:
-        ckpt.save(done, state, config=config_dict, force=is_last)
+        data_state = {"data": dataset.state(done)} if hasattr(dataset, "state") else None
+        ckpt.save(done, state, config=config_dict, metadata=data_state, force=is_last)
         last_good = done
   finally:
     ckpt.close()

@@ -5,6 +5,12 @@
   python -m experiments.adapt --config experiments/configs/adapt.py:cosmos_2b \
       --config.data.kind=shards --config.data.path=/data/libero_latents --workdir /ckpt/da2b
 
+``data.kind=shards`` reads a directory of latent shards, e.g. the tokenized 93-keyframe videos
+and instruction embeddings of collected demos written by ``python -m experiments.pretokenize``,
+in epoch-shuffled, mesh-sharded, prefetched batches (``d4m_jax.data.loader``). Training is
+image-to-video, as in the paper: every sample is conditioned on its first latent frame only
+(``loss.min/max_condition_frames`` = 1; upstream Video2World draws 1 or 2).
+
 Variants:
   cpu        a 4-block, 128-wide DiT on synthetic moving-blob latents; ~5 min on 2 CPU cores.
   tiny       the test net, a few steps (CI smoke runs).
@@ -24,6 +30,9 @@ def _base() -> ml_collections.ConfigDict:
   c.model = ml_collections.ConfigDict()
   c.model.preset = "tiny"  # a d4m_jax.models.dit_config preset
   c.model.overrides = ml_collections.ConfigDict()  # DiTConfig field overrides
+  # Start a fresh run from these weights (an `experiments.import_weights` output directory);
+  # ignored when the workdir already has checkpoints (then it resumes).
+  c.model.init_from = ""
 
   c.optim = ml_collections.ConfigDict()
   c.optim.preset = "v2w_2b"  # d4m_jax.training.optimizer.PRESETS: the paper's recipe
@@ -33,7 +42,7 @@ def _base() -> ml_collections.ConfigDict:
   c.loss.noise = "log_normal"  # paper's domain adaptation: log sigma ~ N(0, 1); or "cosmos"
   c.loss.text_dropout = 0.2  # classifier-free guidance dropout
   c.loss.min_condition_frames = 1
-  c.loss.max_condition_frames = 2
+  c.loss.max_condition_frames = 1  # image-to-video from the first frame (the paper)
 
   c.ema = ml_collections.ConfigDict()
   c.ema.enabled = True
@@ -48,6 +57,7 @@ def _base() -> ml_collections.ConfigDict:
   c.data.width = 16  # latent W (synthetic)
   c.data.text_tokens = 16  # X (T5: 512)
   c.data.seed = 0
+  c.data.prefetch = 2  # batches prepared ahead in a background thread (kind="shards")
 
   c.mesh = ml_collections.ConfigDict()
   c.mesh.data = 1

@@ -17,6 +17,14 @@ A region `r` with `(:target t)` is referred to elsewhere as `t_r` (e.g. `main_ta
 `wooden_cabinet_1_top_side`); that is LIBERO's naming rule. Predicate names are matched
 case-insensitively (LIBERO lower-cases them) and stored in the canonical spelling of
 `PREDICATE_ARITY`.
+
+LIBERO's own files need two tolerances, which the parser grants:
+- a region may target a name that no section declares: every LIBERO-Goal file lists
+  `(right_region (:target bowl_drainer_1))` without a `bowl_drainer_1`. Such a region is kept in
+  `ProblemSpec.unbound_regions` (out of `regions`, so scenes never build it) as long as nothing
+  refers to it; a predicate that does is an error that names the unbound region;
+- `(:obj_of_interest ...)` may list region full names (`wooden_cabinet_1_middle_region`) as well
+  as fixtures and objects.
 """
 
 from __future__ import annotations
@@ -110,6 +118,8 @@ class ProblemSpec:
     init: initial-placement predicates.
     goal: goal predicates; success is their conjunction.
     source: where the text came from (path or `<string>`).
+    unbound_regions: regions whose target is declared nowhere and which nothing refers to (LIBERO
+      leaves such leftovers in its files, see the module docstring); never built.
   """
 
   problem: str
@@ -122,6 +132,7 @@ class ProblemSpec:
   init: tuple[Predicate, ...]
   goal: tuple[Predicate, ...]
   source: str = "<string>"
+  unbound_regions: tuple[Region, ...] = ()
 
   def region(self, full_name: str) -> Region:
     """Returns the region called `<target>_<name>`; raises KeyError listing the known ones."""
@@ -296,8 +307,9 @@ def _goal(node: SList, source: str) -> tuple[Predicate, ...]:
   return (_predicate(body, source),)
 
 
-def _check_references(spec: ProblemSpec, positions: dict[str, tuple[int, int]]) -> None:
-  """Every region target and predicate argument must name a declared entity or region."""
+def _check_references(spec: ProblemSpec, positions: dict[str, tuple[int, int]]) -> ProblemSpec:
+  """Every predicate argument must name a declared entity or region; returns `spec` with the
+  regions whose target is undeclared moved to `unbound_regions` (module docstring)."""
   src = spec.source
   entities = [e.name for e in spec.fixtures + spec.objects]
   dup = sorted({n for n in entities if entities.count(n) > 1})
@@ -308,22 +320,31 @@ def _check_references(spec: ProblemSpec, positions: dict[str, tuple[int, int]]) 
   if dup:
     raise BDDLError(src, f"regions declared more than once: {dup}")
   known_entities = set(entities)
-  for r in spec.regions:
-    if r.target not in known_entities:
-      line, col = positions.get("region:" + r.name, (None, None))
-      raise BDDLError(src, f"region {r.name!r} targets {r.target!r}, which is not a declared "
-                      f"fixture or object (declared: {sorted(known_entities)})", line, col)
-  known = known_entities | set(regions)
+  bound = tuple(r for r in spec.regions if r.target in known_entities)
+  unbound = tuple(r for r in spec.regions if r.target not in known_entities)
+
+  def hint() -> str:
+    # Why a name the author meant may be missing: its region targets an undeclared entity.
+    notes = []
+    for r in unbound:
+      line, _ = positions.get("region:" + r.full_name, (None, None))
+      notes.append(f"region {r.name!r} (line {line}) targets {r.target!r}, which is not a "
+                   f"declared fixture or object (declared: {sorted(known_entities)})")
+    return ("; note: " + "; ".join(notes)) if notes else ""
+
+  known = known_entities | {r.full_name for r in bound}
   for section, preds in (("init", spec.init), ("goal", spec.goal)):
     for p in preds:
       missing = [a for a in p.args if a not in known]
       if missing:
         raise BDDLError(src, f"(:{section}) {p.name} refers to undeclared name(s) {missing}; "
-                        "expected a fixture, an object or a region '<target>_<region>'", p.line,
-                        p.col)
+                        "expected a fixture, an object or a region '<target>_<region>'" + hint(),
+                        p.line, p.col)
   for name in spec.obj_of_interest:
-    if name not in known_entities:
-      raise BDDLError(src, f"(:obj_of_interest) lists {name!r}, which is not declared")
+    if name not in known:
+      raise BDDLError(src, f"(:obj_of_interest) lists {name!r}, which is not a declared fixture, "
+                      "object or region" + hint())
+  return dataclasses.replace(spec, regions=bound, unbound_regions=unbound)
 
 
 def parse_bddl(text: str, source: str = "<string>") -> ProblemSpec:
@@ -376,19 +397,18 @@ def parse_bddl(text: str, source: str = "<string>") -> ProblemSpec:
   if ":regions" in sections:
     for node in sections[":regions"].items[1:]:
       regions.append(_region(node, source))
-      positions["region:" + regions[-1].name] = (node.line, node.col)
+      positions["region:" + regions[-1].full_name] = (node.line, node.col)
   fixtures = _typed_names(sections[":fixtures"], source) if ":fixtures" in sections else ()
   objects = _typed_names(sections[":objects"], source)
   ooi = ()
   if ":obj_of_interest" in sections:
-    ooi = tuple(_atom(a, source, "an object name")
+    ooi = tuple(_atom(a, source, "an object or region name")
                 for a in sections[":obj_of_interest"].items[1:])
   init = tuple(_predicate(p, source) for p in sections[":init"].items[1:])
   goal = _goal(sections[":goal"], source)
   spec = ProblemSpec(problem, domain, " ".join(words), tuple(regions), fixtures, objects, ooi,
                      init, goal, source)
-  _check_references(spec, positions)
-  return spec
+  return _check_references(spec, positions)
 
 
 def parse_bddl_file(path: str | os.PathLike) -> ProblemSpec:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Callable, Iterable
 
-from mjx_envs.objects import groceries, tabletop
+from mjx_envs.objects import fixtures, groceries, kitchen, tabletop
 from mjx_envs.objects.base import Articulation, Geom, ObjectModel, Site
 
 # BDDL type name -> builder(instance_name). `table` and `floor` are arena fixtures (made by
@@ -20,8 +20,13 @@ OBJECT_TYPES: dict[str, Callable[[str], ObjectModel]] = {
   "plate": tabletop.plate,
   "glazed_rim_porcelain_ramekin": tabletop.glazed_rim_porcelain_ramekin,
   "cookies": tabletop.cookies,
-  "wooden_cabinet": tabletop.wooden_cabinet,
-  "flat_stove": tabletop.flat_stove,
+  # Articulated fixtures with pullable handles and a turnable knob (LIBERO-Goal needs them; the
+  # Spatial scene shares them).
+  "wooden_cabinet": fixtures.wooden_cabinet,
+  "flat_stove": fixtures.flat_stove,
+  "microwave": fixtures.microwave,
+  "wine_rack": fixtures.wine_rack,
+  "wine_bottle": kitchen.wine_bottle,
   "basket": groceries.basket,
   "alphabet_soup": groceries.alphabet_soup,
   "tomato_sauce": groceries.tomato_sauce,
@@ -34,7 +39,9 @@ OBJECT_TYPES: dict[str, Callable[[str], ObjectModel]] = {
   "bbq_sauce": groceries.bbq_sauce,
   "salad_dressing": groceries.salad_dressing,
 }
-ARENA_FIXTURES = {"table": "tabletop", "floor": "floor"}
+# Arena fixture type -> the arena kind that has it. LIBERO's kitchen table is the tabletop arena's
+# table (same size and height, libero.md section 2).
+ARENA_FIXTURES = {"table": "tabletop", "kitchen_table": "tabletop", "floor": "floor"}
 
 
 class UnknownObjectTypeError(KeyError):

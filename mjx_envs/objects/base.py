@@ -1,10 +1,10 @@
 """Declarative object models: primitives, sites and articulations that add themselves to an MjSpec.
 
 An `ObjectModel` describes one LIBERO object or fixture as a handful of primitive geoms (box,
-sphere, capsule; cylinders only as VISUAL geoms, because MJX-JAX has no cylinder-box pair and the
-finger pads are boxes), the sites that predicates read (e.g. `wooden_cabinet_1_top_side`) and any
-articulated parts (drawers, a stove knob). `ObjectModel.add_to(spec, pos, quat)` writes it into a
-`mujoco.MjSpec`:
+sphere, capsule; cylinders only as VISUAL geoms, because MJX-JAX has no cylinder-box pair and
+supports, fixtures and most objects are boxes), the sites that predicates read (e.g.
+`wooden_cabinet_1_top_side`) and any articulated parts (drawers, a stove knob).
+`ObjectModel.add_to(spec, pos, quat)` writes it into a `mujoco.MjSpec`:
 
 - the root body is named after the instance (`plate_1`); movable objects get a free joint
   `<name>_joint0` (robosuite's naming), fixtures are mocap bodies so that their pose can be part of
@@ -57,8 +57,8 @@ _TYPES = {
   "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
   "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
 }
-# Geom types a collision geom may have: the gripper's pads and hand are boxes, and MJX-JAX has no
-# cylinder-box / ellipsoid-box pair.
+# Geom types a collision geom may have: supports, fixtures and most objects are boxes, and MJX-JAX
+# has no cylinder-box / ellipsoid-box pair. (The gripper's pads and hand are capsules.)
 _COLLIDING_TYPES = ("box", "sphere", "capsule")
 LAYERS = ("base", "body", "grip")
 
@@ -343,9 +343,12 @@ def ring_walls(n: int, r_bottom: float, r_top: float, z0: float, z1: float, thic
                rgba, colliding_every: int = 2) -> tuple[Geom, ...]:
   """Walls forming a regular n-gon that flares from `r_bottom` to `r_top` (a bowl's side).
 
-  All n walls render (boxes); every `colliding_every`-th one also gets a hidden capsule along its
-  centre line in the "grip" layer: that is where a gripper pinches the rim. Capsules rather than
-  boxes because a capsule-box pair costs MJX 2 contact slots instead of 4.
+  All n walls render (boxes); every `colliding_every`-th one also gets a hidden box on its centre
+  plane in the "grip" layer: that is where a gripper pinches the rim. The grip layer meets only the
+  robot, whose collision geoms are capsules (`mjx_envs.robot.panda`), so each pair is MJX's
+  analytic capsule-box (2 contact slots): a pad capsule parallel to the wall touches it at both
+  ends of its segment, a couple that keeps the pinched bowl from pivoting. (These were capsules
+  while the pads were boxes; a capsule pad on a capsule wall makes one contact only.)
 
   Args:
     n: number of sides.
@@ -355,24 +358,25 @@ def ring_walls(n: int, r_bottom: float, r_top: float, z0: float, z1: float, thic
     z1: height of the top edge (the rim).
     thickness: wall thickness (m).
     rgba: colour.
-    colliding_every: every k-th wall gets a collision capsule.
+    colliding_every: every k-th wall gets a collision box.
 
   Returns:
-    `n` render-only boxes (wall 0 facing +x, counter-clockwise) and the capsules.
+    `n` render-only boxes (wall 0 facing +x, counter-clockwise) and the grip boxes.
   """
   tilt = math.atan2(r_top - r_bottom, z1 - z0)
   half_h = 0.5 * math.hypot(r_top - r_bottom, z1 - z0)
   r_mid, z_mid = 0.5 * (r_bottom + r_top), 0.5 * (z0 + z1)
   half_w = r_top * math.tan(math.pi / n) + thickness / 2
   tilt_q = (math.cos(tilt / 2), 0.0, math.sin(tilt / 2), 0.0)  # about the wall's tangent (y)
-  walls, caps = [], []
-  radius = thickness / 2 + 0.001
+  walls, grips = [], []
+  # 1 mm thicker than the drawn wall on each side (as the capsules were); half the wall's width,
+  # which leaves +-1 cm of tangential slack for the pads and keeps clear of the wall's corners.
+  grip_half = (thickness / 2 + 0.001, 0.5 * half_w, half_h)
   for i in range(n):
     a = 2 * math.pi * i / n
     pos = (r_mid * math.cos(a), r_mid * math.sin(a), z_mid)
     quat = quat_mul(yaw_quat(a), tilt_q)
     walls.append(box((thickness / 2, half_w, half_h), pos, rgba, collide=False, quat=quat))
     if i % colliding_every == 0:
-      caps.append(Geom("capsule", (radius, half_h - radius), pos, rgba, visible=False, quat=quat,
-                       layer="grip"))
-  return tuple(walls + caps)
+      grips.append(Geom("box", grip_half, pos, rgba, visible=False, quat=quat, layer="grip"))
+  return tuple(walls + grips)

@@ -10,9 +10,10 @@ mesh scale applied). Poses follow how LIBERO rotates each mesh (`envs/objects/ho
 This reading of LIBERO's samplers is ours (libero.md does not list poses). Lying objects have their
 long axis along the object's y. As in LIBERO the origin is at the object's centre and the density
 is 100 kg/m^3, with a mass floor (`HOPE_MIN_MASS`, see `_mass`). Cans render as cylinders but
-collide as a box, which also keeps them from rolling (MJX-JAX has no cylinder-box pair and the
-finger pads are boxes). The basket is a bottom and four walls with LIBERO's `contain_region`
-site; its interior is 0.125 x 0.117 m, so a 0.146 m bottle only fits upright or diagonally.
+collide as a box, which also keeps them from rolling (MJX-JAX has no cylinder-box pair, and the
+other objects and the basket are boxes). The basket is a bottom and four walls with LIBERO's
+`contain_region` site; its interior is 0.125 x 0.117 m, so a 0.146 m bottle only fits upright or
+diagonally.
 """
 
 from __future__ import annotations

@@ -28,9 +28,17 @@ The numbers themselves live in `panda_params.py`, each with its source ([FCI], [
   fingers.
 * **Geometry (ours)**: visual geoms are primitive capsules, cylinders and boxes sized to the Panda's
   silhouette, white links with dark-grey joint housings, group 1, no collision. Collision is three
-  boxes only: the hand and the two finger pads (friction (2, 0.05, 1e-4) [RS]), category GRIPPER
-  (`mjx_envs.collision`), group 3. `arm_collision=True` adds forearm/wrist capsules (category ARM,
-  objects only). The pads' inner faces sit exactly at the finger joint positions, so the servo
+  capsules only: the hand (along the finger axis) and the two finger pads (vertical, 8 mm thick,
+  2.2 cm tall, friction (2, 0.05, 1e-4) [RS]), category GRIPPER (`mjx_envs.collision`), group 3.
+  Capsules, not boxes (robosuite's pads are boxes): MJX-JAX's box-box manifold repeats contact
+  points when the incident face is clipped to fewer than four corners, and each repeated point is
+  one more soft constraint row pushing the same way, so a pad or the palm pressed on a box-shaped
+  object gained energy until objects were thrown metres away and the step went NaN (a random-action
+  rollout of LIBERO-Object's orange-juice task, ~16% of scripted Spatial grasps). Capsule-box,
+  capsule-capsule and capsule-plane are analytic in MJX and give distinct points: a vertical pad
+  pressed on a box face touches it at the two clipped ends of its segment (a couple 1.4 cm tall
+  against pivoting in the pinch). `arm_collision=True` adds forearm/wrist capsules (category ARM,
+  objects only). The pads' inner surfaces sit exactly at the finger joint positions, so the servo
   targets equal the half-opening between the pads. The "mounted" variant adds a visual-only
   pedestal under the base (LIBERO's RethinkMount collides through a cylinder, which MJX cannot pair
   with boxes; objects never reach it).
@@ -109,8 +117,15 @@ _ARM_COLLISION: dict[int, tuple[float, tuple]] = {
 # Hand and finger boxes (ours), in the hand frame / finger frames: half sizes [m].
 _HAND_HALF = (0.030, 0.100, 0.026)  # x (front-back), y (finger axis), z (along the tool)
 _HAND_CENTER_Z = 0.032
+# Hand collision capsule along the finger axis: its radius is the box's half-height, so the palm's
+# lowest line stays 0.039 m above the grip site and the ends reach the box's +-0.10 m.
+HAND_RADIUS = _HAND_HALF[2]
+HAND_HALF_LENGTH = _HAND_HALF[1] - HAND_RADIUS
 _FINGER_HALF = (0.0105, 0.0070, 0.0270)
-_PAD_HALF = (0.0085, 0.0040, 0.0110)
+# Finger pad capsules (vertical, along the hand z): 8 mm thick like robosuite's pad boxes and
+# 2.2 cm tall overall; their x extent shrinks from the box's 17 mm to 8 mm (a line contact).
+PAD_RADIUS = 0.0040
+PAD_HALF_LENGTH = 0.0110 - PAD_RADIUS
 _PAD_CENTER_Z = P.GRIP_SITE_Z - P.FINGER_ORIGIN_Z  # pads centred on the grip site height
 
 
@@ -149,7 +164,8 @@ def _add_hand(spec: mujoco.MjSpec, link7: mujoco.MjsBody) -> None:
   _add_visual(hand, _CYLINDER, [0.040, 0.004, 0], DARK, pos=[0, 0, 0.004])
   _add_visual(hand, _BOX, list(_HAND_HALF), WHITE, pos=[0, 0, _HAND_CENTER_Z])
   geom = hand.add_geom(
-    name=HAND_GEOM, type=_BOX, size=list(_HAND_HALF), pos=[0, 0, _HAND_CENTER_Z],
+    name=HAND_GEOM, type=_CAPSULE, size=[HAND_RADIUS, 0, 0],
+    fromto=[0, -HAND_HALF_LENGTH, _HAND_CENTER_Z, 0, HAND_HALF_LENGTH, _HAND_CENTER_Z],
     group=collision.GROUP_COLLISION_ONLY,
   )
   collision.apply(geom, collision.Category.GRIPPER)
@@ -175,12 +191,15 @@ def _add_hand(spec: mujoco.MjSpec, link7: mujoco.MjsBody) -> None:
     )
     finger_centre = [0, sign * _FINGER_HALF[1], _FINGER_HALF[2]]
     _add_visual(finger, _BOX, list(_FINGER_HALF), WHITE, pos=finger_centre)
-    # Dark rubber pad, drawn 0.2 mm proud of the finger so the ray caster has no coplanar faces.
-    pad_vis = [_PAD_HALF[0] + 2e-4, _PAD_HALF[1] + 2e-4, _PAD_HALF[2] + 2e-4]
-    _add_visual(finger, _BOX, pad_vis, DARK, pos=[0, sign * _PAD_HALF[1], _PAD_CENTER_Z])
+    # Dark rubber pad, drawn 0.2 mm proud of the collision capsule (no coincident surfaces for the
+    # ray caster), on the finger's inner face.
+    pad_y = sign * PAD_RADIUS
+    _add_visual(finger, _CAPSULE, PAD_RADIUS + 2e-4, DARK,
+                fromto=[0, pad_y, _PAD_CENTER_Z - PAD_HALF_LENGTH, 0, pad_y,
+                        _PAD_CENTER_Z + PAD_HALF_LENGTH])
     pad = finger.add_geom(
-      name=PAD_GEOMS[k], type=_BOX, size=list(_PAD_HALF),
-      pos=[0, sign * _PAD_HALF[1], _PAD_CENTER_Z],
+      name=PAD_GEOMS[k], type=_CAPSULE, size=[PAD_RADIUS, PAD_HALF_LENGTH, 0],
+      pos=[0, pad_y, _PAD_CENTER_Z],
       friction=list(P.PAD_FRICTION), group=collision.GROUP_COLLISION_ONLY,
     )
     collision.apply(pad, collision.Category.GRIPPER)

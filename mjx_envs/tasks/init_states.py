@@ -46,6 +46,9 @@ SETTLE_STEPS = 300  # x 2 ms
 MAX_SETTLE_SHIFT = 0.02  # m
 REST_SPEED = 0.02  # m/s or rad/s, the largest object dof speed at the end of settling
 OPEN_DRAWER_QPOS = -0.15
+# Where an init `Open` / `Close` puts a joint, by kind (inside the predicate thresholds).
+OPEN_QPOS = {"drawer": OPEN_DRAWER_QPOS, "door": -1.6}
+CLOSED_QPOS = {"drawer": 0.005, "door": 0.0}
 MAX_TRIES = 400
 INIT_DIR = os.path.join(os.path.dirname(__file__), "init_files")
 
@@ -147,9 +150,9 @@ class Sampler:
         target = p.args[0]
         joints = (self.scene.sites[target].joint_names if target in self.scene.sites
                   else self.scene.entities[target].joint_names)
-        value = OPEN_DRAWER_QPOS if p.name == "Open" else 0.005
+        table = OPEN_QPOS if p.name == "Open" else CLOSED_QPOS
         for j in joints[:1] if p.name == "Open" else joints:
-          d.qpos[self._qadr(j)] = value
+          d.qpos[self._qadr(j)] = table[predicates.joint_kind(j)]
       elif p.name in ("Turnon", "Turnoff"):
         for j in self.scene.entities[p.args[0]].joint_names:
           d.qpos[self._qadr(j)] = 1.0 if p.name == "Turnon" else -0.003

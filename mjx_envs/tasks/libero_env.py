@@ -70,7 +70,10 @@ class LiberoTaskEnv(ManipulationEnv):
     self._obj_bodies = {o: scene.entities[o].body_id for o in scene.object_names}
     self._fixture_bodies = {f: scene.entities[f].body_id for f in scene.fixture_names}
     goal = self._problem.goal[0]
-    self._goal_obj = scene.entities[goal.args[0]].body_id
+    if goal.args[0] in scene.entities:
+      self._goal_obj = scene.entities[goal.args[0]].body_id
+    else:  # `Open <drawer region>` (LIBERO-Goal): the body that carries the site, the drawer
+      self._goal_obj = int(scene.mj_model.site_bodyid[scene.sites[goal.args[0]].site_id])
     target = goal.args[1] if len(goal.args) > 1 else goal.args[0]
     if target in scene.entities:
       self._goal_target = ("body", scene.entities[target].body_id, np.zeros(3, np.float32))

@@ -13,7 +13,8 @@ collision geoms with `dist <= 0`):
 - `In(A, S)`: `p_A` strictly inside `p_S +- |R_S h|`, the lower z bound lowered by 0.01 m (no
   contact needed).
 - `Open`/`Close` of a drawer region use its own slide joint: open if `q < -0.14`, closed if `q > 0`;
-  of a fixture: `Open` if any of its joints is open, `Close` if all are closed.
+  of a fixture: `Open` if any of its joints is open, `Close` if all are closed. A microwave door
+  hinge is open if `q < -1.3`, closed if `q > -0.005`.
 - `Turnon`/`Turnoff` of the stove knob hinge: on if `q >= 0.5`, off if `q < 0`.
 
 Everything is evaluated from a `PhysicsView` (xpos, site_xpos, site_xmat, qpos, contact geom ids
@@ -43,6 +44,11 @@ DRAWER_OPEN_BELOW = -0.14
 DRAWER_CLOSED_ABOVE = 0.0
 KNOB_ON_FROM = 0.5
 KNOB_OFF_BELOW = 0.0
+DOOR_OPEN_BELOW = -1.3
+DOOR_CLOSED_ABOVE = -0.005
+# Open/Close thresholds by joint kind: (open if q < first, closed if q > second).
+OPEN_CLOSE = {"drawer": (DRAWER_OPEN_BELOW, DRAWER_CLOSED_ABOVE),
+              "door": (DOOR_OPEN_BELOW, DOOR_CLOSED_ABOVE)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,11 +90,14 @@ class PredicateError(ValueError):
   """A predicate that cannot be evaluated on this scene (wrong argument kinds, unknown joint)."""
 
 
-def _joint_kind(name: str) -> str:
+def joint_kind(name: str) -> str:
+  """"drawer", "door" or "knob", from the articulation joint's name (`mjx_envs.objects`)."""
   if name.endswith("_level"):
     return "drawer"
   if name.endswith("knob_joint"):
     return "knob"
+  if name.endswith("door_joint"):
+    return "door"
   raise PredicateError(f"joint {name!r} has no Open/Close/Turnon/Turnoff thresholds")
 
 
@@ -157,15 +166,19 @@ class GoalChecker:
     else:
       raise PredicateError(f"{source}: {p.name}({target}): {target!r} has no articulation joint")
     adr = np.array([m_qposadr(scene.mj_model, j) for j in joints], np.int32)
-    kinds = {_joint_kind(j) for j in joints}
-    if p.name in ("Open", "Close") and kinds != {"drawer"}:
-      raise PredicateError(f"{source}: {p.name}({target}) needs drawer joints, got {joints}")
-    if p.name in ("Turnon", "Turnoff") and kinds != {"knob"}:
+    kinds = [joint_kind(j) for j in joints]
+    if p.name in ("Open", "Close") and not set(kinds) <= set(OPEN_CLOSE):
+      raise PredicateError(f"{source}: {p.name}({target}) needs drawer or door joints, got "
+                           f"{joints}")
+    if p.name in ("Turnon", "Turnoff") and set(kinds) != {"knob"}:
       raise PredicateError(f"{source}: {p.name}({target}) needs a knob joint, got {joints}")
+    if p.name in ("Open", "Close"):
+      open_below = np.array([OPEN_CLOSE[k][0] for k in kinds], np.float32)
+      closed_above = np.array([OPEN_CLOSE[k][1] for k in kinds], np.float32)
     if p.name == "Open":
-      return lambda v: jnp.any(v.qpos[adr] < DRAWER_OPEN_BELOW)
+      return lambda v: jnp.any(v.qpos[adr] < open_below)
     if p.name == "Close":
-      return lambda v: jnp.all(v.qpos[adr] > DRAWER_CLOSED_ABOVE)
+      return lambda v: jnp.all(v.qpos[adr] > closed_above)
     if p.name == "Turnon":
       return lambda v: jnp.any(v.qpos[adr] >= KNOB_ON_FROM)
     return lambda v: jnp.all(v.qpos[adr] < KNOB_OFF_BELOW)

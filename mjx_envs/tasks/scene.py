@@ -22,8 +22,13 @@ Contact budget. MJX allocates contact slots for every candidate geom pair. Colli
 keep rims and walls off supports; on top of that `_prune_pairs` excludes body pairs that no task
 of the scene's structure brings together (e.g. two distractors, a distractor and the basket).
 The custom numeric `max_contact_points` (`MAX_CONTACT_POINTS`) caps the contacts MJX keeps per
-step. `Scene.contact_report()` gives the counts (LIBERO-Spatial: 79 candidate pairs, 268 slots
-before the cap; LIBERO-Object: 53-76 pairs, 212-304 slots).
+step. `Scene.contact_report()` gives the counts (measured with the capsule finger pads and the
+handled cabinet: LIBERO-Spatial 83 candidate pairs, 200 slots before the cap; LIBERO-Object 53-76
+pairs, 140-214 slots; LIBERO-Goal 92 pairs, 239 slots).
+
+Missing stand-ins. `find_missing(problem)` (`mjx_envs.tasks.stand_ins`) lists everything a
+problem names that cannot be built; `build_spec` raises all of it as one `MissingNamesError`
+before building anything.
 """
 
 from __future__ import annotations
@@ -36,15 +41,20 @@ import numpy as np
 
 from mjx_envs import arena, collision
 from mjx_envs.bddl import ProblemSpec
-from mjx_envs.objects import ARENA_FIXTURES, ObjectModel, make_object, require_types
+from mjx_envs.objects import ARENA_FIXTURES, ObjectModel, make_object
 from mjx_envs.robot import panda
+# Re-exported: callers catch these from here.
+from mjx_envs.tasks.stand_ins import (  # pylint: disable=unused-import
+  PROBLEM_ARENAS,
+  MissingNames,
+  MissingNamesError,
+  SceneError,
+  find_missing,
+  placement_region,
+)
 
-# LIBERO problem class -> arena kind.
-PROBLEM_ARENAS = {
-  "LIBERO_Tabletop_Manipulation": "tabletop",
-  "LIBERO_Floor_Manipulation": "floor",
-}
-ARENA_FIXTURE_BODY = {"table": arena.TABLE_BODY, "floor": None}  # floor plane is on the world body
+# Arena fixture type -> its body (None: the floor plane is on the world body).
+ARENA_FIXTURE_BODY = {"table": arena.TABLE_BODY, "kitchen_table": arena.TABLE_BODY, "floor": None}
 # TargetZone sites: half-height and offset below the support surface (LIBERO: 0.02 above the table
 # body origin, whose top is 0.025 above it).
 ZONE_HALF_Z = 0.007
@@ -53,10 +63,6 @@ ZONE_BELOW_SURFACE = 0.005
 # `max_contact_points`), which bounds the constraint rows the solver sees. A resting scene uses
 # ~20-30 (4 per box resting on a box or plane) and a grasp adds ~4-8.
 MAX_CONTACT_POINTS = 64
-
-
-class SceneError(ValueError):
-  """A problem that parses but cannot be built (unknown arena, missing site, ...)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,14 +149,15 @@ def _ncon(m: mujoco.MjModel, g1: int, g2: int) -> int:
 
 
 def structure_key(problem: ProblemSpec) -> tuple:
-  """What determines the compiled model: problem class, entities, regions, goal objects.
+  """What the compiled model's layout depends on: problem class, entities, regions.
 
-  All ten LIBERO-Spatial files share one key (only their init predicates differ), so they share
-  one model; `build_scene` caches on this key.
+  All ten LIBERO-Spatial files share one key (only their init predicates differ), and so do the
+  ten LIBERO-Goal files (only init, goal and language differ), so each suite shares one model.
+  Goals decide which contacts the model keeps (`_prune_pairs`); `cached_scene` therefore builds one
+  model per key from the goals and inits of the whole sibling group.
   """
   regions = tuple((r.full_name, r.ranges) for r in problem.regions)
-  return (problem.problem, problem.fixtures, problem.objects, regions,
-          tuple(sorted(_movers(problem))))
+  return (problem.problem, problem.fixtures, problem.objects, regions)
 
 
 def _movers(problem: ProblemSpec) -> set[str]:
@@ -190,18 +197,10 @@ def _zone_site(world, name, rng, surface_z):
 
 def _nominal_pose(problem: ProblemSpec, name: str, surface_z: float):
   """A fixture's nominal pose: the centre of its init region and yaw interval."""
-  for p in problem.init:
-    if p.name == "On" and p.args[0] == name:
-      try:
-        region = problem.region(p.args[1])
-      except KeyError:
-        break
-      if region.ranges:
-        x0, y0, x1, y1 = region.ranges[0]
-        yaw = float(np.mean(region.yaw_rotation[0])) if region.yaw_rotation else 0.0
-        return (0.5 * (x0 + x1), 0.5 * (y0 + y1), surface_z), yaw
-  raise SceneError(f"{problem.source}: fixture {name!r} needs an init '(On {name} <region>)' with "
-                   ":ranges on the table or floor to be placed")
+  region = placement_region(problem, name)  # `find_missing` checked there is one
+  x0, y0, x1, y1 = region.ranges[0]
+  yaw = float(np.mean(region.yaw_rotation[0])) if region.yaw_rotation else 0.0
+  return (0.5 * (x0 + x1), 0.5 * (y0 + y1), surface_z), yaw
 
 
 def build_spec(problem: ProblemSpec, stack_from=()) -> tuple[mujoco.MjSpec, dict[str, ObjectModel]]:
@@ -216,14 +215,13 @@ def build_spec(problem: ProblemSpec, stack_from=()) -> tuple[mujoco.MjSpec, dict
     (spec, object models by instance name).
 
   Raises:
-    SceneError: unknown problem class, an unplaceable fixture, or a site the objects lack.
-    UnknownObjectTypeError: listing every type without a builder.
+    MissingNamesError: (a `SceneError` and an `UnknownObjectTypeError`) before anything is built,
+      listing every unknown problem class, type, site and unplaceable fixture at once.
   """
-  kind = PROBLEM_ARENAS.get(problem.problem)
-  if kind is None:
-    raise SceneError(f"{problem.source}: problem class {problem.problem!r} has no arena; known: "
-                     f"{sorted(PROBLEM_ARENAS)}")
-  require_types([e.type for e in problem.fixtures + problem.objects], problem.source)
+  missing = find_missing(problem)
+  if missing:
+    raise MissingNamesError(problem.source, missing)
+  kind = PROBLEM_ARENAS[problem.problem]
   spec = arena.make_arena(kind)
   pos, quat, mounted = arena.robot_base_pose(kind)
   panda.add_panda(spec, pos, quat, mounted=mounted)
@@ -238,9 +236,6 @@ def build_spec(problem: ProblemSpec, stack_from=()) -> tuple[mujoco.MjSpec, dict
     model.add_to(spec, (-0.3 + 0.15 * i, 0.0, surface + 0.5))
   for fix in problem.fixtures:
     if fix.type in ARENA_FIXTURES:
-      if ARENA_FIXTURES[fix.type] != kind and fix.type == "table":
-        raise SceneError(f"{problem.source}: fixture {fix.name!r} is a table but the "
-                         f"{problem.problem} arena has none")
       continue
     model = make_object(fix.type, fix.name)
     models[fix.name] = model
@@ -248,18 +243,9 @@ def build_spec(problem: ProblemSpec, stack_from=()) -> tuple[mujoco.MjSpec, dict
     model.add_to(spec, p, (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)))
 
   arena_names = {f.name for f in problem.fixtures if f.type in ARENA_FIXTURES}
-  missing = []
   for region in problem.regions:
-    if region.target in arena_names:
-      if region.ranges:
-        _zone_site(spec.worldbody, region.full_name, region.ranges[0], surface)
-      else:
-        missing.append(region.full_name)
-    elif region.full_name not in models[region.target].site_names:
-      missing.append(region.full_name)
-  if missing:
-    raise SceneError(f"{problem.source}: region(s) {missing} name no site of their target "
-                     "(and have no :ranges); add the site to the object model")
+    if region.target in arena_names:  # `find_missing` checked the other sites exist
+      _zone_site(spec.worldbody, region.full_name, region.ranges[0], surface)
   _prune_pairs(spec, (problem,) + tuple(stack_from), models, kind)
   if not any(n.name == "max_contact_points" for n in spec.numerics):
     spec.add_numeric(name="max_contact_points", data=[MAX_CONTACT_POINTS])
@@ -381,7 +367,7 @@ def build_scene(problem: ProblemSpec, stack_from=()) -> Scene:
   """Builds and compiles the scene of `problem` (uncached; see `cached_scene`).
 
   Raises:
-    SceneError, UnknownObjectTypeError: see `build_spec`.
+    MissingNamesError: see `build_spec`.
     ValueError: from `collision.check_categories` if a geom has no collision category.
   """
   spec, models = build_spec(problem, stack_from)

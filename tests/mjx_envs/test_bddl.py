@@ -157,11 +157,13 @@ SHIPPED = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "..", "
                                         "bddl_files", "*", "*.bddl")))
 
 
-def test_all_twenty_shipped_files_parse():
-  assert len(SHIPPED) == 20
+def test_all_thirty_shipped_files_parse():
+  assert len(SHIPPED) == 30
   for path in SHIPPED:
     spec = parse_bddl_file(path)
     suite = os.path.basename(os.path.dirname(path))
+    if suite == "libero_goal":  # languages and goals: tests/mjx_envs/test_goal_suite.py
+      continue
     # The two language strings of libero.md section 1 differ for Spatial and Object.
     task_lang = language_from_filename(path)
     assert task_lang.startswith("pick up the ") and spec.language.startswith("Pick the ")

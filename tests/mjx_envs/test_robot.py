@@ -53,8 +53,8 @@ def test_contact_pairs_are_few_and_match_mjx(model):
   names = collision.describe_pairs(m)
   slots = mjx.make_data(m)._impl.contact.dist.shape[0]
   print(f"{len(names)} candidate pairs, {slots} contact slots: {names}")
-  # Only the 3 gripper boxes and the box collide: gripper x {table top, or floor without a table},
-  # gripper x box, box x {floor, table top}.
+  # Only the 3 gripper capsules and the box collide: gripper x {table top, or floor without a
+  # table}, gripper x box, box x {floor, table top}.
   tabletop = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, arena.TABLE_GEOM) >= 0
   assert len(names) == 3 + 3 + (2 if tabletop else 1)
   if tabletop:  # the floor under the table meets objects only
@@ -173,7 +173,7 @@ def test_finger_pads_close_to_zero_gap_and_open_to_8cm():
     rot = d.xmat[hand].reshape(3, 3)
     # Pad centres in the hand frame: inner faces at +-q along the hand's y axis.
     y = [(rot.T @ (d.geom_xpos[p] - d.xpos[hand]))[1] for p in pads]
-    half = m.geom_size[pads[0]][1]
+    half = m.geom_size[pads[0]][0]  # capsule pads: the radius is the half-thickness
     inner_gap = (y[0] - half) - (y[1] + half)
     assert inner_gap == pytest.approx(gap, abs=1e-9)
     # Pads are centred on the grip site's height along the tool axis.

@@ -39,8 +39,8 @@ def test_unknown_names_are_errors_naming_them():
     mjx_envs.load("libero_spatial/pick_up_the_red_bowl")
   with pytest.raises(KeyError, match="no_such_task"):
     LiberoTaskEnv(SPATIAL, "no_such_task")
-  with pytest.raises(KeyError, match="libero_goal"):
-    suites.get_suite("libero_goal")
+  with pytest.raises(KeyError, match="libero_10"):
+    suites.get_suite("libero_10")
 
 
 def test_bad_task_files_name_the_problem(tmp_path):

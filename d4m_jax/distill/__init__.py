@@ -1,0 +1,9 @@
+"""Latent adversarial distillation of the Video2World DiT (the paper's few-step student).
+
+Modules:
+  discriminator       frozen teacher-DiT features at chosen blocks -> trainable 3D-conv heads.
+  adversarial_losses  hinge losses for D and G, discriminator accuracy.
+  distill_state       generator / heads / two optimizers / EMA state and its shardings.
+  distill_step        the one jitted, sharded distillation step.
+  sampling            teacher (AB2) and student (few-step) samplers over parameters.
+"""

@@ -1,0 +1,134 @@
+"""Training the video tokenizer (causal video VAE) and reporting reconstruction quality.
+
+  python -m experiments.train_tokenizer                            # `tiny`, synthetic videos
+  python -m experiments.train_tokenizer --config experiments/configs/tokenizer.py:tiny \
+      --config.data.path=data/mjx_libero/libero_spatial --workdir runs/tokenizer_tiny
+  python -m experiments.train_tokenizer --config experiments/configs/tokenizer.py:wan2.1 \
+      --config.model.init_from=Wan2.1_VAE.safetensors --config.data.path=data/mjx_libero
+
+Variants:
+  tiny    the `tiny` preset (base width 16, 2,577,987 parameters) trained for 300 steps on random
+          16 x 16 crops of 9-frame 64 x 64 clips (batch 4; the VAE is fully convolutional) and
+          evaluated on whole 64 x 64 frames, whose latents are [3, 8, 8, 16]; without data.path
+          it trains on synthetic moving shapes. Sized to finish in minutes on 2 CPU cores
+          (measured 5 min of CPU time), which is a pipeline run, not a good tokenizer: it reached
+          PSNR 12.7 dB / SSIM 0.72 with near-flat reconstructions. Quality needs thousands of
+          steps on larger crops (e.g. --config.trainer.num_steps=20000 --config.data.train_crop=32
+          --config.data.batch_size=16 on a GPU).
+  test    `tiny` at base width 8 on 5-frame 16 x 16 clips for a few steps (CI).
+  wan2.1  fine-tunes the released Wan2.1 VAE (`model.init_from`, a .safetensors / .npz / .pth
+          state dict with upstream names) on 17-frame 128 x 128 clips in bf16 compute (GPU).
+"""
+
+import ml_collections
+
+from d4m_jax import sharding as shd
+
+
+def _base() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.model = ml_collections.ConfigDict()
+  c.model.preset = "tiny"  # d4m_jax.tokenizer.config preset: "tiny" or "wan2.1"
+  c.model.overrides = ml_collections.ConfigDict()  # TokenizerConfig field overrides
+  c.model.init_from = ""  # upstream state dict (.safetensors / .npz) used when no checkpoint exists
+  # Save the trained tokenizer with the measured per-channel latent mean / std (False: keep the
+  # preset's, e.g. Wan2.1's published statistics when fine-tuning the released weights).
+  c.model.measure_latent_stats = True
+
+  c.loss = ml_collections.ConfigDict()
+  c.loss.l1_weight = 1.0  # mean |x_hat - x| on [-1, 1] pixels
+  c.loss.l2_weight = 0.0  # mean (x_hat - x)^2
+  c.loss.edge_weight = 0.5  # L1 on spatial finite differences (sharpness, no perceptual net)
+  c.loss.kl_weight = 1e-6  # KL per latent element
+
+  c.optim = ml_collections.ConfigDict()
+  c.optim.lr = 2e-3  # constant after warm-up
+  c.optim.b1 = 0.9
+  c.optim.b2 = 0.99
+  c.optim.eps = 1e-8
+  c.optim.weight_decay = 0.0
+  c.optim.clip_norm = 1.0
+  c.optim.schedule = "lambda_linear"  # linear warm-up from f_start, then f_max (= f_min)
+  c.optim.warm_up_steps = (20,)
+  c.optim.cycle_lengths = (10_000_000,)
+  c.optim.f_start = (0.01,)
+  c.optim.f_max = (1.0,)
+  c.optim.f_min = (1.0,)
+
+  c.data = ml_collections.ConfigDict()
+  c.data.path = ""  # episode HDF5 file or directory; "" = synthetic moving shapes
+  c.data.image_key = "agentview_rgb"  # camera under obs/
+  c.data.frames = 9  # clip length, 1 + 4k
+  c.data.frame_stride = 1  # take every n-th stored frame
+  c.data.height = 64  # frames are resized to this (synthetic: generated at it)
+  c.data.width = 64
+  c.data.train_crop = 16  # side of the random square training crops (0: whole frames)
+  c.data.batch_size = 4  # global batch (a multiple of the data-parallel devices avoids replication)
+  c.data.holdout_demos = 1  # demos per file kept out of training for evaluation
+  c.data.seed = 0
+
+  c.eval = ml_collections.ConfigDict()
+  c.eval.batch_size = 4  # whole-frame clips in the fixed evaluation batch
+  c.eval.window = 4  # encode the report clips in upstream's chunks (first frame, then 4 frames)
+  c.eval.stats_batches = 4  # training batches used to measure the latent mean / std
+  c.eval.save_mp4 = False  # also write clip 0 as GT | reconstruction mp4
+
+  c.mesh = ml_collections.ConfigDict()
+  c.mesh.data = 1
+  c.mesh.fsdp = -1  # the rest of the devices: batch-parallel (parameters are replicated)
+  c.mesh.context = 1
+  c.mesh.tensor = 1
+  c.mesh.num_devices = 0  # use the first n devices (0 = all)
+  # The tokenizer's own rules: batch over the data axes, everything else unsharded (its
+  # 127M parameters are small; the causal convs would need halos to split time).
+  c.sharding_rules = [
+    [shd.BATCH, [shd.DATA_AXIS, shd.FSDP_AXIS]],
+    [shd.TIME, None],
+    [shd.HEIGHT, None],
+    [shd.WIDTH, None],
+    [shd.CHANNELS, None],
+  ]
+
+  c.trainer = ml_collections.ConfigDict()
+  c.trainer.num_steps = 300
+  c.trainer.log_every = 25
+  c.trainer.save_every = 100
+  c.trainer.keep_checkpoints = 2
+  c.trainer.async_checkpointing = True
+  c.trainer.seed = 0
+  c.trainer.eval_every = 100
+  return c
+
+
+def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  c = _base()
+  if variant == "tiny":
+    pass
+  elif variant == "test":
+    c.model.overrides.base_dim = 8
+    c.data.frames, c.data.height, c.data.width, c.data.train_crop = 5, 16, 16, 0
+    c.eval.batch_size = 8
+    c.eval.stats_batches = 1
+    c.trainer.num_steps = 4
+    c.trainer.log_every = 2
+    c.trainer.save_every = 0
+    c.trainer.eval_every = 2
+    c.trainer.async_checkpointing = False
+  elif variant == "wan2.1":
+    c.model.preset = "wan2.1"
+    c.model.measure_latent_stats = False
+    c.model.overrides.dtype = "bfloat16"  # upstream encodes in bf16; fp32 master weights
+    c.optim.lr = 1e-5
+    c.optim.warm_up_steps = (100,)
+    c.loss.edge_weight = 0.0
+    c.data.frames, c.data.height, c.data.width, c.data.train_crop = 17, 128, 128, 0
+    c.data.batch_size = 8
+    c.eval.stats_batches = 16
+    c.trainer.num_steps = 2_000
+    c.trainer.log_every = 20
+    c.trainer.save_every = 500
+    c.trainer.eval_every = 250
+  else:
+    raise ValueError(f"unknown tokenizer variant {variant!r}: tiny, test, wan2.1")
+  c.lock()
+  return c

@@ -1,0 +1,562 @@
+"""Privileged-state scripted pick-and-place expert: a batched finite-state machine in JAX.
+
+  expert = make_expert(env)                     # a LiberoTaskEnv (reads its static task facts)
+  carry = expert.init(obs, key)                 # obs: dict of [B, ...] arrays
+  carry, action, extras = expert.step(carry, obs, key)   # action [B, 7] in [-1, 1]
+  carry, action = expert(carry, obs, key)       # the `mjx_envs.rollout.Policy` protocol
+
+Only the observation dict drives it (`privileged/<object>_pos/_quat`, `privileged/goal_target_pos`,
+`eef_pos`, `eef_quat`, `gripper_qpos`), so it runs inside an evaluation `lax.scan` next to learned
+policies. From the env it takes static facts only: which object the goal moves and where to
+(`On`/`In` of the first goal predicate), and the objects' shapes (`grasps.grasp_set`).
+
+Phases per world (`PHASES`): approach above the grasp (gripper open, wrist turned to the grasp
+yaw) -> descend -> close -> lift -> carry above the place target -> lower -> release -> retreat. The
+grasp candidate (bowl wall / box axis) is chosen once, by `init`, by finger clearance
+(`grasps.score_grasps`); its target pose is then recomputed every step from the live object pose,
+and the carry targets use the live object-to-hand offset, so slip in the hand is corrected. A lost
+object (too far from the fingers while lifting or carrying) sends the world back to `approach`.
+
+Motion is a saturated proportional law on the OSC_POSE deltas (action 1 = 5 cm / 0.5 rad per
+step): with gain 1 the controller's goal is the target itself once within 5 cm, and the action's
+norm is capped per phase and rate-limited per step, so trajectories are smooth straight lines.
+Per-episode randomness from the `init` key (heights, speed, place offset, gripper timing, the scale
+of a small Ornstein-Uhlenbeck drift on free-space moves) is kept in the carry; the step key drives
+the drift.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from flax import struct
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from mjx_envs.experts import grasps, obstacles
+from mjx_envs.robot import panda
+
+PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+APPROACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(len(PHASES))
+OPEN, CLOSE = -1.0, 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+  """Gains, thresholds and randomisation ranges of the scripted expert (lengths in m)."""
+
+  # OSC_POSE action scale (must match the env's controller config).
+  max_dpos: float = 0.05
+  max_drot: float = 0.5
+  # Proportional gains: action = gain * error / scale (gain 1: the OSC goal is the target).
+  pos_gain: float = 1.0
+  rot_gain: float = 1.0
+  # Gain on the way down to a grasp or a place: near full reach the OSC settles up to ~1 cm short
+  # of its goal (and a rim grasp needs a few mm); gain 2 halves that and stays well damped
+  # (damping ratio ~0.7 with the OSC's critically damped kp 150).
+  precise_gain: float = 2.0
+  # Action-norm caps: free-space moves (times the episode's speed factor), descents, rotation.
+  max_speed: float = 1.0
+  slow_speed: float = 0.45
+  slow_zone: float = 0.05  # descents slow down this far above their end [m]
+  near_place: float = 0.02  # object this close (xy) to its place: the carry starts to sink [m]
+  descend_xy_gate: float = 0.01  # descents hold their height while this far off in xy [m]
+  held_speed: float = 0.75  # action-norm cap while an object is held (times the episode speed)
+  max_rot_speed: float = 0.6
+  # Largest change of the arm action per step (smoothness); gentler while holding, because the
+  # object's inertia pivots it in the pinch.
+  max_action_delta: float = 0.25
+  max_action_delta_held: float = 0.12
+  # A slow integral on top of `precise_gain` removes the rest of that offset; it only integrates
+  # errors below `integral_zone` (no wind-up while travelling) and stays below `integral_limit`.
+  integral_gain: float = 0.05  # per step
+  integral_limit: float = 0.008  # m
+  integral_zone: float = 0.01  # m: per-axis error below which the error is integrated
+  # Phase thresholds.
+  approach_xy_tol: float = 0.012
+  approach_z_tol: float = 0.02
+  yaw_tol: float = 0.08  # rad, of the whole orientation error
+  grasp_xy_tol: float = 0.004  # both pads must reach a bowl's wall together
+  grasp_z_tol: float = 0.006
+  place_xy_tol: float = 0.008
+  place_z_tol: float = 0.004
+  lost_distance: float = 0.03  # grasp point this far from the grip site while held: lost
+  settled_action: float = 0.12  # horizontal action norm below which a move counts as finished
+  # Box grasps (cartons, cans, bottles; not bowl rims): the descent must have all but stopped
+  # before the fingers close, and the arm is then held still (zero OSC delta) while they close.
+  # A 0.1 kg box pinched by pads (friction 2) that still slide along its faces at ~1 mm/step is
+  # whipped over by the pad friction: on LIBERO-Object's upright orange-juice carton the hand's
+  # last correction of 2-3 mm toppled it on contact in 2 of 4 episodes. A bowl rim keeps the
+  # active hold (`precise_gain`): both pads must meet its 1 cm wall together.
+  box_settled_action: float = 0.04
+  # Closing: the fingers carry 1 kg of armature each (robosuite's), so pads arriving at full
+  # speed kick a 58 g bowl off its support. They close at full speed until `close_slow_margin`
+  # from the object, then with the command pulsed on one step in `close_pulse_period`.
+  close_slow_margin: float = 0.012
+  close_pulse_period: int = 3
+  grasp_steps: int = 24  # closing gives up after this many steps
+  # Phase time limits [control steps]: move on when a target is not reached (e.g. a contact).
+  approach_steps: int = 80
+  descend_steps: int = 40
+  lift_steps: int = 40
+  carry_steps: int = 90
+  lower_steps: int = 40
+  # Heights: object bottom this far above the tallest obstacle near the carry path and the place
+  # support; a placed object is let go this far above its resting height. Pressing it onto the
+  # support instead makes the pinched rim pivot and can squirt the bowl out of the fingers.
+  carry_clearance: float = 0.04
+  place_hover: float = 0.004
+  # Palm this far above an `In` region's top when releasing into it (a basket's walls).
+  container_palm_clearance: float = 0.015
+  # Obstacles within this distance of the straight carry path count for the carry height.
+  path_margin: float = 0.08
+  # Randomisation (uniform ranges; `randomize=False` uses the midpoints and no drift).
+  randomize: bool = True
+  pregrasp_height: tuple[float, float] = (0.07, 0.11)
+  grasp_dz: tuple[float, float] = (-0.003, 0.003)
+  speed: tuple[float, float] = (0.85, 1.0)
+  extra_clearance: tuple[float, float] = (0.0, 0.03)
+  place_jitter_on: float = 0.006  # radius of the place offset for `On` (LIBERO's bound: 0.03)
+  place_jitter_in: float = 0.012  # ... and for `In` (a basket region is +-0.061)
+  close_steps: tuple[int, int] = (2, 5)  # [lo, hi): steps squeezing after the pads touch
+  release_steps: tuple[int, int] = (5, 8)
+  drift_std: float = 0.04  # stationary std of the OU drift on free-space moves (action units)
+  drift_decay: float = 0.85  # OU decay per step
+
+
+@struct.dataclass
+class ExpertCarry:
+  """Per-world state of the machine (leading [B] axis in the batched API)."""
+
+  phase: jax.Array  # [] int32, index into PHASES
+  t_phase: jax.Array  # [] int32 steps spent in the phase
+  t: jax.Array  # [] int32 steps since init
+  candidate: jax.Array  # [] int32 chosen grasp candidate
+  prev_action: jax.Array  # [6] last arm action (rate limiting)
+  drift: jax.Array  # [3] OU state
+  integral: jax.Array  # [3] integrated position error of the precise phases [m]
+  hold_xy: jax.Array  # [2] xy held while lifting / retreating
+  hold_quat: jax.Array  # [4] xyzw hand orientation kept while the object is held
+  hold_pos: jax.Array  # [3] grip-site position held while the fingers close
+  carry_bottom: jax.Array  # [] object-bottom height for the carry; retreat height [m]
+  regrasps: jax.Array  # [] int32
+  prev_opening: jax.Array  # [] finger opening (qpos magnitude) at the previous step [m]
+  squeezed: jax.Array  # [] int32 consecutive steps with the pads stopped on the object
+  # Episode parameters (drawn on the first step).
+  pregrasp_height: jax.Array
+  grasp_dz: jax.Array
+  speed: jax.Array
+  extra_clearance: jax.Array
+  place_offset: jax.Array  # [2]
+  close_steps: jax.Array
+  release_steps: jax.Array
+  drift_scale: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+  """Static facts of one pick-and-place goal, taken from the env."""
+
+  obj: str  # object to move
+  relation: str  # "On" or "In"
+  target: str  # target object name, or the goal site name
+  target_is_object: bool
+  grasp: grasps.GraspSet
+  target_top: float  # collision top of the target object above its origin (On object)
+  obstacles: obstacles.ObstacleTable  # the other objects and the fixtures' parts
+  shoulder: tuple[float, float, float]  # world position of the Panda's joint 2 (fixed)
+
+
+def task_spec(env) -> TaskSpec:
+  """Reads the goal and object shapes of a `LiberoTaskEnv` (or anything with `.problem`/`.scene`).
+
+  Raises:
+    ValueError: a goal that is not one `On`/`In` of a movable object (naming the task file).
+  """
+  problem, scene = env.problem, env.scene
+  goal = problem.goal
+  if not goal or goal[0].name not in ("On", "In") or len(goal[0].args) != 2:
+    raise ValueError(f"{problem.source}: the scripted expert needs a goal (On|In <object> "
+                     f"<target>), got {[(p.name, p.args) for p in goal]}")
+  if len(goal) > 1:
+    raise ValueError(f"{problem.source}: the scripted expert handles one goal predicate, got "
+                     f"{len(goal)}")
+  relation, (obj, target) = goal[0].name, goal[0].args
+  models = scene.object_models
+  if obj not in models or not models[obj].movable:
+    raise ValueError(f"{problem.source}: goal object {obj!r} is not a movable object")
+  target_is_object = target in models
+  if relation == "In" and target_is_object:
+    raise ValueError(f"{problem.source}: In({obj}, {target}) needs a region site as target")
+  target_top = grasps.collision_extent(models[target])[1] if target_is_object else 0.0
+  m = scene.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_kinematics(m, d)  # joint 2 sits on joint 1's axis: its position never changes
+  shoulder = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, panda.LINK_BODIES[2])]
+  return TaskSpec(
+    obj=obj, relation=relation, target=target, target_is_object=target_is_object,
+    grasp=grasps.grasp_set(models[obj]), target_top=target_top,
+    obstacles=obstacles.ObstacleTable.from_scene(scene, obj),
+    shoulder=tuple(float(x) for x in shoulder))
+
+
+# ---- small geometry helpers ----------------------------------------------------------------------
+
+
+def _quat_mul(a, b):
+  """Hamilton product of xyzw quaternions."""
+  ax, ay, az, aw = a[0], a[1], a[2], a[3]
+  bx, by, bz, bw = b[0], b[1], b[2], b[3]
+  return jnp.stack([
+    aw * bx + ax * bw + ay * bz - az * by,
+    aw * by - ax * bz + ay * bw + az * bx,
+    aw * bz + ax * by - ay * bx + az * bw,
+    aw * bw - ax * bx - ay * by - az * bz,
+  ])
+
+
+def _down_quat(yaw):
+  """xyzw quaternion of `Rz(yaw) diag(1, -1, -1)`: hand pointing down, turned by `yaw`."""
+  # diag(1, -1, -1) is a half turn about x: (1, 0, 0, 0) xyzw; Rz(yaw) first in the product.
+  rz = jnp.stack([0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2), jnp.cos(yaw / 2)])
+  return _quat_mul(rz, jnp.array([1.0, 0.0, 0.0, 0.0]))
+
+
+def _grasp_quat(yaw, axis_angle, tilt):
+  """xyzw quaternion of the hand for a grasp: `_down_quat(yaw)` tilted by `tilt` about the
+  horizontal axis perpendicular to the finger direction `axis_angle`, so the tool axis leans the
+  way the pinched wall does (`grasps.GraspSet.tilts`)."""
+  u = jnp.stack([jnp.cos(axis_angle), jnp.sin(axis_angle), 0.0 * axis_angle])
+  t = jnp.stack([-u[1], u[0], 0.0 * axis_angle])  # z x u: rotating -z about it by +tilt gives -a
+  q_tilt = jnp.concatenate([jnp.sin(tilt / 2) * t, jnp.cos(tilt / 2)[None]])
+  return _quat_mul(q_tilt, _down_quat(yaw))
+
+
+def _rotation_error(desired, current):
+  """World-frame rotation vector taking `current` to `desired` (xyzw quaternions) [3]."""
+  conj = current * jnp.array([-1.0, -1.0, -1.0, 1.0])
+  q = _quat_mul(desired, conj)
+  q = jnp.where(q[3] < 0, -q, q)  # shortest way round
+  v = q[:3]
+  s = jnp.linalg.norm(v)
+  angle = 2.0 * jnp.arctan2(s, q[3])
+  return jnp.where(s > 1e-9, v / jnp.maximum(s, 1e-9) * angle, 2.0 * v)
+
+
+def _hand_yaw(eef_quat):
+  rot = grasps.quat_xyzw_to_mat(eef_quat)
+  return jnp.arctan2(rot[1, 0], rot[0, 0])
+
+
+def _cap_norm(v, cap):
+  n = jnp.linalg.norm(v)
+  return v * jnp.minimum(1.0, cap / jnp.maximum(n, 1e-9))
+
+
+def _uniform(key, lo_hi, randomize):
+  lo, hi = lo_hi
+  if not randomize:
+    return jnp.asarray(0.5 * (lo + hi), jnp.float32)
+  return jax.random.uniform(key, (), jnp.float32, lo, hi)
+
+
+class ScriptedExpert:
+  """The batched pick-and-place machine of one task (see the module docstring).
+
+  Args:
+    spec: the task's static facts (`task_spec(env)`).
+    config: an `ExpertConfig`.
+  """
+
+  def __init__(self, spec: TaskSpec, config: ExpertConfig = ExpertConfig()):
+    self.spec, self.config = spec, config
+
+  # ---- observation reading ---------------------------------------------------------------------
+
+  def _obj(self, obs):
+    return obs[f"privileged/{self.spec.obj}_pos"], obs[f"privileged/{self.spec.obj}_quat"]
+
+  def _obstacles(self, obs) -> jax.Array:
+    """[M, 9] obstacles of one world (`obstacles.ObstacleTable.assemble`)."""
+    return self.spec.obstacles.assemble(obs)
+
+  def _place_target(self, obs, grasp_local_z):
+    """(xy [2], z [] of the object origin) where the object is let go."""
+    s, c = self.spec, self.config
+    target = obs["privileged/goal_target_pos"]
+    gs = s.grasp
+    if s.relation == "On" and s.target_is_object:
+      z = target[2] + s.target_top - gs.bottom_z + c.place_hover
+    elif s.relation == "On":  # a region site: rest on its top face
+      z = target[2] + obs["privileged/goal_target_size"][2] - gs.bottom_z + c.place_hover
+    else:
+      # In a region: as low as the palm may go above the region's top (a basket's walls), but
+      # with the origin inside the region.
+      top = target[2] + obs["privileged/goal_target_size"][2]
+      palm_z = top + c.container_palm_clearance - grasps.PALM_ABOVE_SITE
+      z = jnp.minimum(palm_z - grasp_local_z, top - 0.02)
+    return target[:2], z
+
+  # ---- API -------------------------------------------------------------------------------------
+
+  def init_single(self, obs: dict[str, jax.Array], key: jax.Array | None = None) -> ExpertCarry:
+    """The carry of one world at the start of an episode.
+
+    Draws the episode's parameters from `key` (their midpoints when `key` is None or
+    `config.randomize` is off) and chooses the grasp candidate from the current (settled) scene.
+    """
+    c, s = self.config, self.spec
+    r = c.randomize and key is not None
+    k = jax.random.split(key if key is not None else jax.random.PRNGKey(0), 8)
+    jitter = c.place_jitter_in if s.relation == "In" else c.place_jitter_on
+    if r:
+      radius = jitter * jnp.sqrt(jax.random.uniform(k[4]))
+      angle = jax.random.uniform(k[5], (), jnp.float32, 0.0, 2 * math.pi)
+      offset = radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+      close = jax.random.randint(k[6], (), *c.close_steps)
+      release = jax.random.randint(k[7], (), *c.release_steps)
+    else:
+      offset = jnp.zeros(2, jnp.float32)
+      close = jnp.asarray(c.close_steps[1] - 1, jnp.int32)
+      release = jnp.asarray(c.release_steps[1] - 1, jnp.int32)
+    obj_pos, obj_quat = self._obj(obs)
+    points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
+    scores = obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
+                                    _hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder))
+    zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
+    return ExpertCarry(
+      phase=zi, t_phase=zi, t=zi, candidate=jnp.argmax(scores).astype(jnp.int32),
+      prev_action=jnp.zeros(6, jnp.float32), drift=jnp.zeros(3, jnp.float32),
+      integral=jnp.zeros(3, jnp.float32),
+      hold_xy=jnp.zeros(2, jnp.float32), hold_quat=jnp.array([1.0, 0.0, 0.0, 0.0]),
+      hold_pos=jnp.zeros(3, jnp.float32),
+      carry_bottom=zf, regrasps=zi, prev_opening=zf, squeezed=zi,
+      pregrasp_height=_uniform(k[0], c.pregrasp_height, r),
+      grasp_dz=_uniform(k[1], c.grasp_dz, r),
+      speed=_uniform(k[2], c.speed, r),
+      extra_clearance=_uniform(k[3], c.extra_clearance, r),
+      place_offset=offset.astype(jnp.float32), close_steps=close.astype(jnp.int32),
+      release_steps=release.astype(jnp.int32),
+      drift_scale=jnp.asarray(c.drift_std if r else 0.0, jnp.float32))
+
+  def _carry_bottom(self, obs, start_xy, place_xy, place_bottom, extra):
+    """Object-bottom height that clears obstacles near the straight carry path and the target."""
+    obst = self._obstacles(obs)
+    tallest = place_bottom
+    if obst.shape[0]:
+      near = obstacles.segment_distance(start_xy, place_xy, obst) < self.config.path_margin
+      tallest = jnp.maximum(tallest, jnp.max(jnp.where(near, obst[:, 8], -jnp.inf)))
+    return tallest + self.config.carry_clearance + extra
+
+  def step_single(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
+    """One control step of one world: `(carry, action [7], extras)`."""
+    c, s = self.config, self.spec
+    drift_key = key
+
+    eef = obs["eef_pos"]
+    obj_pos, obj_quat = self._obj(obs)
+    points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
+    grasp_pt = points[carry.candidate] + jnp.array([0.0, 0.0, 1.0]) * carry.grasp_dz
+    grasp_yaw = grasps.hand_yaw_for_axis(axes[carry.candidate])
+    grasp_quat = _grasp_quat(grasp_yaw, axes[carry.candidate],
+                             jnp.asarray(s.grasp.tilts)[carry.candidate])
+    grasp_local_z = float(s.grasp.points[0, 2])  # same height for every candidate
+    place_xy, place_z = self._place_target(obs, grasp_local_z)
+    place_xy = place_xy + carry.place_offset
+    offset = eef - obj_pos  # live object-to-hand offset (meaningful while held)
+    obj_bottom = obj_pos[2] + s.grasp.bottom_z
+    # Pre-grasp up the (tilted) tool axis: the last approach runs along the pinched wall.
+    tilt = jnp.asarray(s.grasp.tilts)[carry.candidate]
+    pre = grasp_pt + carry.pregrasp_height * grasps.tool_up(axes[carry.candidate], tilt)
+
+    phase, tp = carry.phase, carry.t_phase
+    lost = jnp.linalg.norm(grasp_pt - eef) > c.lost_distance
+    rot_err_grasp = _rotation_error(grasp_quat, obs["eef_quat"])
+    yaw_err = jnp.linalg.norm(rot_err_grasp)
+
+    # ---- transitions (evaluated on the current observation) ----
+    err_pre = pre - eef
+    at_pre = ((jnp.linalg.norm(err_pre[:2]) < c.approach_xy_tol)
+              & (jnp.abs(err_pre[2]) < c.approach_z_tol) & (yaw_err < c.yaw_tol))
+    err_g = grasp_pt - eef
+    box = s.grasp.kind == "box"  # static: one program per task
+    settle = c.box_settled_action if box else c.settled_action
+    at_grasp = ((jnp.linalg.norm(err_g[:2]) < c.grasp_xy_tol) & (jnp.abs(err_g[2]) < c.grasp_z_tol)
+                & (jnp.linalg.norm(carry.prev_action[:3]) < settle))
+    lifted = obj_bottom > carry.carry_bottom - 0.02
+    # Settled above the place: close in xy and no longer commanding a horizontal move (the object
+    # would otherwise keep its momentum into the descent).
+    above_place = ((jnp.linalg.norm(obj_pos[:2] - place_xy) < c.place_xy_tol)
+                   & (jnp.linalg.norm(carry.prev_action[:2]) < c.settled_action))
+    placed = obj_pos[2] < place_z + c.place_z_tol
+
+    nxt = phase
+    nxt = jnp.where((phase == APPROACH) & (at_pre | (tp >= c.approach_steps)), DESCEND, nxt)
+    nxt = jnp.where((phase == DESCEND) & (at_grasp | (tp >= c.descend_steps)), GRASP, nxt)
+    # Closing ends once the pads have stopped on the object for `close_steps` steps; fingers
+    # that closed on nothing start the grasp over.
+    opening = 0.5 * (obs["gripper_qpos"][0] - obs["gripper_qpos"][1])
+    half_width = jnp.asarray(s.grasp.half_widths)[carry.candidate]
+    stopped = jnp.abs(opening - carry.prev_opening) < 2e-4
+    touching = opening < half_width + 0.002
+    squeezed = jnp.where((phase == GRASP) & stopped & touching, carry.squeezed + 1, 0)
+    missed = (phase == GRASP) & (opening < 0.5 * half_width) & stopped
+    gripped = (squeezed >= carry.close_steps) | (tp >= c.grasp_steps)
+    nxt = jnp.where((phase == GRASP) & gripped & ~missed, LIFT, nxt)
+    nxt = jnp.where(missed, APPROACH, nxt)
+    nxt = jnp.where((phase == LIFT) & (lifted | (tp >= c.lift_steps)), CARRY, nxt)
+    nxt = jnp.where((phase == CARRY) & (above_place | (tp >= c.carry_steps)), LOWER, nxt)
+    nxt = jnp.where((phase == LOWER) & (placed | (tp >= c.lower_steps)), RELEASE, nxt)
+    nxt = jnp.where((phase == RELEASE) & (tp >= carry.release_steps), RETREAT, nxt)
+    # A held object that left the fingers (slipped, knocked off): open and start over.
+    dropped = ((phase == LIFT) | (phase == CARRY) | (phase == LOWER)) & (tp > 2) & lost
+    dropped = dropped | missed
+    nxt = jnp.where(dropped, APPROACH, nxt)
+    entered = nxt != phase
+    tp = jnp.where(entered, 0, tp + 1)
+    # Carry height and the xy held while lifting are fixed when the lift starts.
+    start_lift = entered & (nxt == LIFT)
+    place_bottom = place_z + s.grasp.bottom_z
+    carry_bottom = jnp.where(
+      start_lift,
+      self._carry_bottom(obs, obj_pos[:2], place_xy, jnp.maximum(place_bottom, obj_bottom),
+                         carry.extra_clearance),
+      carry.carry_bottom)
+    hold_xy = jnp.where(start_lift, eef[:2], carry.hold_xy)
+    # The fingers close around the pose the descent reached (not pushing further down).
+    start_grasp = entered & (nxt == GRASP)
+    hold_pos = jnp.where(start_grasp, eef, carry.hold_pos)
+    # While held, the object turns with the hand: a grasp orientation recomputed from the object's
+    # pose would chase itself, so the orientation is frozen when the fingers start to close.
+    hold_quat = jnp.where(entered & (nxt == GRASP), grasp_quat, carry.hold_quat)
+    # Retreat to a fixed point above the release pose (a moving target would stretch the arm).
+    start_retreat = entered & (nxt == RETREAT)
+    hold_xy = jnp.where(start_retreat, eef[:2], hold_xy)
+    carry_bottom = jnp.where(start_retreat, eef[2] + carry.pregrasp_height, carry_bottom)
+    phase = nxt
+
+    # ---- targets of the (new) phase ----
+    # Approach: rise first when low and far (after a lost grasp), then go over and down.
+    far_low = (jnp.linalg.norm(err_pre[:2]) > 0.03) & (eef[2] < pre[2] - 0.03)
+    approach_t = jnp.where(far_low, jnp.concatenate([eef[:2], pre[2:]]), pre)
+    lift_t = jnp.concatenate([hold_xy, (carry_bottom - s.grasp.bottom_z + offset[2])[None]])
+    # Close to the place the carry already sinks to `slow_zone` above the release height.
+    near_place = jnp.linalg.norm(obj_pos[:2] - place_xy) < c.near_place
+    carry_level = carry_bottom - s.grasp.bottom_z
+    carry_z = jnp.where(near_place, jnp.minimum(carry_level, place_z + c.slow_zone), carry_level)
+    carry_t = jnp.concatenate([place_xy + offset[:2], (carry_z + offset[2])[None]])
+    lower_t = jnp.concatenate([place_xy + offset[:2], (place_z + offset[2])[None]])
+    release_t = eef
+    retreat_t = jnp.concatenate([hold_xy, carry_bottom[None]])
+    # Descents pause while the hand is off to the side (at full reach the arm drifts while going
+    # down; coming down off-centre hooks a pad on the bowl's rim).
+    off_g = jnp.linalg.norm(grasp_pt[:2] - eef[:2]) > c.descend_xy_gate
+    descend_t = jnp.where(off_g, jnp.concatenate([grasp_pt[:2], eef[2:]]), grasp_pt)
+    off_p = jnp.linalg.norm(lower_t[:2] - eef[:2]) > c.descend_xy_gate
+    lower_t = jnp.where(off_p, jnp.concatenate([lower_t[:2], eef[2:]]), lower_t)
+    targets = jnp.stack([approach_t, descend_t, hold_pos, lift_t, carry_t, lower_t, release_t,
+                         retreat_t])
+    target = targets[phase]
+    free = (phase == APPROACH) | (phase == LIFT) | (phase == CARRY) | (phase == RETREAT)
+    # Descents run at full speed until `slow_zone` above their end, then slowly.
+    far_above = (eef[2] - target[2]) > c.slow_zone
+    fast = free | (((phase == DESCEND) | (phase == LOWER)) & far_above)
+    held_phase = (phase == LIFT) | (phase == CARRY) | (phase == LOWER)
+    top_speed = jnp.where(held_phase, c.held_speed, c.max_speed) * carry.speed
+    cap = jnp.where(fast, top_speed, c.slow_speed)
+    cap = jnp.where((phase == GRASP) | (phase == RELEASE), 0.2, cap)
+    err = target - eef
+    # Integral action only once close (no wind-up while still travelling), reset per phase.
+    precise = (phase == DESCEND) | (phase == LOWER)
+    integral = jnp.where(entered, 0.0, carry.integral)
+    near = jnp.abs(err) < c.integral_zone
+    integral = jnp.where(precise & near, integral + c.integral_gain * err, integral)
+    integral = jnp.where(precise, jnp.clip(integral, -c.integral_limit, c.integral_limit), 0.0)
+    gain = jnp.where(precise | (phase == GRASP), c.precise_gain, c.pos_gain)
+    a_pos = gain * (err + integral) / c.max_dpos
+    # Straight lines in free space (one norm cap); on the way down to a grasp or a place the
+    # horizontal correction keeps its own budget so it is not starved by the descent.
+    a_split = jnp.concatenate([_cap_norm(a_pos[:2], c.slow_speed), _cap_norm(a_pos[2:], cap)])
+    a_pos = jnp.where(precise, a_split, _cap_norm(a_pos, cap))
+
+    # Wrist: the live grasp orientation until the fingers close, then the frozen one (turning
+    # while the fingers open would drag the released object along).
+    holding = phase >= GRASP
+    rot_err = jnp.where(holding, _rotation_error(hold_quat, obs["eef_quat"]), rot_err_grasp)
+    a_rot = _cap_norm(c.rot_gain * rot_err / c.max_drot, c.max_rot_speed)
+
+    # Smoothness: rate-limit the arm action, and add the OU drift on free-space moves.
+    noise = jax.random.normal(drift_key, (3,))
+    innovation = math.sqrt(1 - c.drift_decay**2) * carry.drift_scale * noise
+    drift = c.drift_decay * carry.drift + innovation
+    a_arm = jnp.concatenate([a_pos + jnp.where(free, drift, 0.0), a_rot])
+    if box:  # hold still while the pads close on a box (see `ExpertConfig.box_settled_action`)
+      a_arm = jnp.where(phase == GRASP, 0.0, a_arm)
+    held = (phase == LIFT) | (phase == CARRY) | (phase == LOWER)
+    delta = jnp.where(held, c.max_action_delta_held, c.max_action_delta)
+    a_arm = carry.prev_action + jnp.clip(a_arm - carry.prev_action, -delta, delta)
+    a_arm = jnp.clip(a_arm, -1.0, 1.0)
+    closed = (phase == GRASP) | (phase == LIFT) | (phase == CARRY) | (phase == LOWER)
+    grip = jnp.where(closed, CLOSE, OPEN)
+    # Slow final approach of the pads (see `ExpertConfig.close_slow_margin`).
+    slow = (phase == GRASP) & (opening < half_width + c.close_slow_margin) & ~touching
+    pulse_on = jnp.mod(tp, c.close_pulse_period) == 0
+    grip = jnp.where(slow & ~pulse_on, 0.0, grip)
+    action = jnp.concatenate([a_arm, grip[None]]).astype(jnp.float32)
+
+    carry = carry.replace(
+      phase=phase.astype(jnp.int32), t_phase=tp.astype(jnp.int32), t=carry.t + 1,
+      prev_action=a_arm, drift=drift, integral=integral, hold_xy=hold_xy, hold_quat=hold_quat,
+      hold_pos=hold_pos,
+      carry_bottom=carry_bottom,
+      regrasps=carry.regrasps + dropped.astype(jnp.int32), prev_opening=opening,
+      squeezed=squeezed.astype(jnp.int32))
+    extras = {"phase": carry.phase, "regrasps": carry.regrasps, "candidate": carry.candidate}
+    return carry, action, extras
+
+  # ---- batched API -----------------------------------------------------------------------------
+
+  def init(self, obs: dict[str, jax.Array], key: jax.Array | None = None) -> ExpertCarry:
+    """Batched `init_single`: obs leaves carry a leading [B] axis; `key` is one PRNG key."""
+    batch = jax.tree.leaves(obs)[0].shape[0]
+    if key is None:
+      return jax.vmap(self.init_single)(obs)
+    return jax.vmap(self.init_single)(obs, jax.random.split(key, batch))
+
+  def step(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
+    """Batched step: `(carry, action [B, 7], extras {name: [B]})`; `key` is one PRNG key."""
+    batch = jax.tree.leaves(obs)[0].shape[0]
+    return jax.vmap(self.step_single)(carry, obs, jax.random.split(key, batch))
+
+  def __call__(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
+    """`mjx_envs.rollout.Policy` protocol: `(carry, action [B, 7])`."""
+    carry, action, _ = self.step(carry, obs, key)
+    return carry, action
+
+
+def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any) -> ScriptedExpert:
+  """The scripted expert of a task env.
+
+  Args:
+    env: a `LiberoTaskEnv` (wrappers are unwrapped) whose observations include `privileged/...`.
+    config: an `ExpertConfig` (default: `ExpertConfig()`).
+    **overrides: config fields to replace, e.g. `randomize=False`.
+
+  Returns:
+    A `ScriptedExpert` with batched `init(obs)` and `step(carry, obs, key)`.
+
+  Raises:
+    ValueError: a goal the expert cannot do (see `task_spec`), or an env config whose OSC action
+      scale differs from the expert's.
+  """
+  config = dataclasses.replace(config or ExpertConfig(), **overrides)
+  base = getattr(env, "unwrapped", env)
+  osc = getattr(getattr(base, "config", None), "osc", None)
+  if osc is not None and (abs(osc.max_dpos - config.max_dpos) > 1e-9
+                          or abs(osc.max_drot - config.max_drot) > 1e-9):
+    raise ValueError(f"env OSC scale ({osc.max_dpos} m, {osc.max_drot} rad) differs from the "
+                     f"expert's ({config.max_dpos} m, {config.max_drot} rad)")
+  return ScriptedExpert(task_spec(base), config)
