@@ -51,28 +51,9 @@ from d4m_jax.training import optimizer as optim_lib  # noqa: E402
 from d4m_jax.training import train_state as ts_lib  # noqa: E402
 from d4m_jax.training import trainer  # noqa: E402
 from d4m_jax.training import world_model_loss as wml  # noqa: E402
-from experiments import runtime  # noqa: E402
+from experiments import adapt, pretokenize, runtime, train_tokenizer  # noqa: E402
 
 
-def _import_stage(name: str):
-  """Imports a stage's entry-point module and drops any --config / --workdir flags it defined.
-
-  ``experiments.train_tokenizer`` defines those absl flags at import (``experiments.adapt``
-  only under ``__main__``); two such modules cannot share a process (DuplicateFlagError), and
-  this command uses their ``run`` functions only.
-  """
-  import importlib  # pylint: disable=import-outside-toplevel
-
-  module = importlib.import_module(f"experiments.{name}")
-  for flag in ("config", "workdir"):
-    if flag in flags.FLAGS:
-      delattr(flags.FLAGS, flag)
-  return module
-
-
-adapt = _import_stage("adapt")
-train_tokenizer = _import_stage("train_tokenizer")
-pretokenize = _import_stage("pretokenize")
 
 
 def define_flags() -> None:

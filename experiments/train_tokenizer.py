@@ -54,10 +54,15 @@ from d4m_jax.training import train_step as step_lib
 from d4m_jax.training import trainer
 from experiments import runtime
 
-_CONFIG = config_flags.DEFINE_config_file(
-  "config", os.path.join(os.path.dirname(__file__), "configs", "tokenizer.py"), "Experiment config."
-)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (resumes if it has checkpoints).")
+
+def define_flags() -> None:
+  """Registers the flags; only when run as a program, since other entry points (and the
+  test process, which imports several of them) define flags of the same names."""
+  config_flags.DEFINE_config_file(
+    "config", os.path.join(os.path.dirname(__file__), "configs", "tokenizer.py"), "Experiment config."
+  )
+  flags.DEFINE_string("workdir", None, "Run directory (resumes if it has checkpoints).")
+
 
 _EVAL_STEP = 2**31 - 1  # synthetic eval clips come from a step no training batch uses
 
@@ -268,13 +273,14 @@ def run(config, workdir: str, log_fn=None) -> dict:
 def main(argv):
   del argv
   runtime.setup()
-  workdir = _WORKDIR.value or os.path.join(
+  workdir = flags.FLAGS.workdir or os.path.join(
     "runs", "tokenizer", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
   )
   print(f"workdir {os.path.abspath(workdir)}", flush=True)
-  report = run(_CONFIG.value, workdir, log_fn=lambda s: print(s, flush=True))
+  report = run(flags.FLAGS.config, workdir, log_fn=lambda s: print(s, flush=True))
   print(f"done: psnr {report['psnr']:.3f} ssim {report.get('ssim', float('nan')):.4f}", flush=True)
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

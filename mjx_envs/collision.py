@@ -14,7 +14,7 @@ categories it should meet. The table below is symmetric, so both halves of that 
 | STATIC   | OBJECT, GRIPPER        | table top, the floor arena's floor, fixtures              |
 | FLOOR    | OBJECT                 | the floor under a table (the robot cannot reach it)       |
 | OBJECT   | all but VISUAL         | free objects (bowls, plates, cans, basket, ...)           |
-| GRIPPER  | OBJECT, STATIC         | the hand box and the two finger pads                      |
+| GRIPPER  | OBJECT, STATIC         | the hand capsule and the two capsule finger pads          |
 | ARM      | OBJECT                 | optional forearm / wrist capsules                         |
 | VISUAL   | nothing                | rendered-only geoms (contype = conaffinity = 0)           |
 
@@ -22,9 +22,10 @@ Static geoms never meet other static geoms, and the robot never meets itself. Ge
 renderer contract: groups 0-2 are drawn, group 3 and above are collision-only.
 
 MJX-JAX has no cylinder-box, cylinder-mesh, ellipsoid-box or ellipsoid-mesh collision
-(`mjx.put_model` raises). The finger pads and the hand are boxes, so anything the gripper may touch
-must be a box, sphere or capsule; cylinders are fine for VISUAL geoms and for pairs with planes,
-spheres, capsules and cylinders.
+(`mjx.put_model` raises). The finger pads and the hand are capsules (MJX's box-box routine returned
+duplicate contact points against box-shaped objects, which injected energy and ejected objects), so
+anything the gripper may touch must be a box, sphere or capsule; cylinders are fine for VISUAL geoms
+and for pairs with planes, spheres, capsules and cylinders.
 """
 
 from __future__ import annotations

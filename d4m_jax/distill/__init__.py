@@ -5,5 +5,7 @@ Modules:
   adversarial_losses  hinge losses for D and G, discriminator accuracy.
   distill_state       generator / heads / two optimizers / EMA state and its shardings.
   distill_step        the one jitted, sharded distillation step.
+  distill_loop        resume / compile / step / log / NaN guard / checkpoint loop around it.
   sampling            teacher (AB2) and student (few-step) samplers over parameters.
+  evaluation          the teacher-vs-student table on decoded videos (FVD, SSIM, PSNR, LPIPS).
 """

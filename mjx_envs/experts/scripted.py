@@ -89,8 +89,9 @@ class ExpertConfig:
   # before the fingers close, and the arm is then held still (zero OSC delta) while they close.
   # A 0.1 kg box pinched by pads (friction 2) that still slide along its faces at ~1 mm/step is
   # whipped over by the pad friction: on LIBERO-Object's upright orange-juice carton the hand's
-  # last correction of 2-3 mm toppled it on contact in 2 of 4 episodes. A bowl rim keeps the
-  # active hold (`precise_gain`): both pads must meet its 1 cm wall together.
+  # last correction of 2-3 mm toppled it on contact in 2 of 4 episodes (states 0-3; with the hold
+  # at least 3 of 4 succeed). A bowl rim keeps the active hold (`precise_gain`): both pads must
+  # meet its 1 cm wall together.
   box_settled_action: float = 0.04
   # Closing: the fingers carry 1 kg of armature each (robosuite's), so pads arriving at full
   # speed kick a 58 g bowl off its support. They close at full speed until `close_slow_margin`

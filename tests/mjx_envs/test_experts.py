@@ -109,7 +109,12 @@ def test_jitted_batched_step_matches_single_world_step(spatial_run):
 @pytest.mark.slow
 def test_object_expert_succeeds():
   """One Object task (its own model: one more compile) x four initial states; one failure in four
-  tolerated, as above."""
+  tolerated, as above.
+
+  The orange-juice expert is below the sweep's target (33/50 on the CPU, 2026-12-12: 3 NaN,
+  4 never lifted, 9 off target), so this only checks that it solves the task, not its rate; the
+  outcome of a world depends on the batch it runs in (MJX float32 contact numerics).
+  """
   task = SUITES[OBJECT].tasks[OBJECT_TASK]
   env = mjx_envs.load(f"{OBJECT}/{task}", render_cameras=())
   _, result = _run(env, _rows(OBJECT, OBJECT_TASK, STATES))

@@ -61,7 +61,19 @@ def test_states_start_at_rest(suite, task):
     assert np.abs(end - start).max() < 1e-3
 
 
-@pytest.mark.parametrize("suite, task", [ALL[4], ALL[17]])
+# Known open defect: the shipped LIBERO-Spatial states were generated before the finger pads became
+# capsules and the bowl got its box grip layer; the Spatial scene's settling now differs (by 1.3e-5
+# in most tasks, and by ~0.1 in two tasks where C MuJoCo's settling goes unstable for some
+# samples), so regenerating does not reproduce them. They stay shipped because they are still valid
+# (test_shipped_states_are_valid) and are the states the expert sweep was measured on; strict xfail
+# makes this test fail loudly once the generator and the files agree again.
+_SPATIAL_STALE = pytest.mark.xfail(
+  strict=True, reason="Spatial states predate the capsule finger pads; regenerate after fixing "
+  "the unstable settling")
+
+
+@pytest.mark.parametrize("suite, task", [pytest.param(*ALL[4], marks=_SPATIAL_STALE), ALL[17],
+                                         ALL[-1]])
 def test_regeneration_reproduces_the_shipped_file(suite, task):
   """Same (suite, task) seed -> the same 50 states. Tolerance 1e-9: C MuJoCo on one platform is
   bitwise deterministic; the slack only absorbs a different BLAS/CPU path elsewhere."""

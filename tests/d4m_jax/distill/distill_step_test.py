@@ -54,6 +54,7 @@ def test_default_feature_blocks_and_validation():
     disc.DiscriminatorConfig(hidden_channels=12, num_groups=8)
 
 
+@pytest.mark.slow  # a DiT backward compile: ~20 s warm, up to ~4 min cold on a busy 2-core CPU
 def test_teacher_features_pass_gradients_to_input_not_to_teacher(setup):
   cfg, graphdef, _, teacher, dcfg, heads_fn, heads_graphdef = setup
   batch = _data(2).batch(0)
@@ -109,6 +110,7 @@ def test_generator_sigma_is_drawn_from_eq_gen_sigma():
   assert set(np.unique(np.asarray(level)).tolist()) == set(range(1, 9))  # all levels visited
 
 
+@pytest.mark.slow  # the 8-device SPMD compile: ~30 s warm, 1-7 min cold on a busy 2-core CPU
 def test_sharded_steps_on_8_devices(setup):
   cfg, graphdef, abstract, teacher, dcfg, heads_fn, heads_graphdef = setup
   assert jax.device_count() == 8
