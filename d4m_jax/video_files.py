@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from typing import Any
 
 import numpy as np
+
+from d4m_jax.data import atomic
 
 _GAP = 2  # white pixels between frame pairs and between clips
 
@@ -48,20 +49,6 @@ def comparison_grid(gt: np.ndarray, recon: np.ndarray, max_clips: int = 4,
       out[y : y + h, x : x + w] = gt[r, f]
       out[y : y + h, x + w : x + 2 * w] = recon[r, f]
   return out
-
-
-def _temp_sibling(path: str, suffix: str) -> str:
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=suffix)
-  os.close(fd)
-  return tmp
-
-
-def _commit(tmp: str, path: str) -> None:
-  with open(tmp, "rb+") as f:
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> str:
@@ -140,15 +127,10 @@ def write_video_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 10
 
 
 def _write_via_temp(path: str, suffix: str, write) -> str:
-  """Runs ``write(tmp)`` on a temporary sibling with ``suffix``, then commits it over ``path``."""
-  tmp = _temp_sibling(path, suffix)
-  try:
+  """Runs ``write(tmp)`` on a temporary sibling with ``suffix`` (OpenCV picks the container from
+  it), then commits it over ``path`` (``d4m_jax.data.atomic.atomic_path``)."""
+  with atomic.atomic_path(path, suffix=suffix) as tmp:
     write(tmp)
-    _commit(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
   return path
 
 
