@@ -30,6 +30,7 @@ import jax  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import mjx_envs  # noqa: E402
+from experiments import evaluate  # noqa: E402
 from mjx_envs import rollout  # noqa: E402
 from mjx_envs.data import collection, libero_hdf5  # noqa: E402
 
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> list[collection.TaskSummary]:
   policies = rollout.PolicyPool(rollout.policy_factory(args.policy))
   cache = {}  # compiled rollouts shared by tasks of one structure (all of LIBERO-Spatial)
   chosen = [int(t) for t in args.tasks.split(",") if t.strip()]
-  suites = mjx_envs.list_suites() if args.suite == "all" else [args.suite]
+  suites = evaluate.libero_suites() if args.suite == "all" else [args.suite]
   jobs = []
   for suite in suites:
     names = mjx_envs.list_tasks(suite)

@@ -5,6 +5,7 @@
       --videos runs/videos
   python -m experiments.evaluate --suite libero_object --policy noop --tasks 0,3 --trials 4
   python -m experiments.evaluate --suite libero_spatial --policy my_pkg.policies:make
+  python -m experiments.evaluate --suite all --policy d4m --checkpoint runs/act_default
 
 Every task runs all its trials in one vmapped batch: reset to initial state i, 10 settle steps
 `[0, 0, 0, 0, 0, 0, -1]`, then the policy until its first success or the suite's step limit
@@ -12,7 +13,9 @@ Every task runs all its trials in one vmapped batch: reset to initial state i, 1
 table at the end; `--json` writes every trial's outcome; `--videos` saves the first
 `--num_videos` rollouts of each task as mp4 (agentview | wrist, upright, 20 fps).
 
-`--policy` is "expert" (privileged-state scripted expert), "noop", "random", or
+`--policy` is "expert" (privileged-state scripted expert), "noop", "random", "d4m" (the trained
+Say-Dream-Act policy of an `experiments.train_action` workdir, `--checkpoint DIR`: the world model
+imagines each episode from its first frame and instruction, the action model acts on it), or
 "package.module:function" where `function(env)` returns `fn(obs, key) -> action` or a
 `mjx_envs.rollout.Policy`. Cameras in the observations: none for the built-in policies (videos
 are rendered separately), both for a custom policy; `--cameras` overrides.
@@ -55,7 +58,20 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--libero_image_convention", action="store_true",
                  help="observations upside down, as LIBERO's raw images")
   p.add_argument("--xla_cache", default="", help="persistent XLA compilation cache directory")
+  d = p.add_argument_group("--policy d4m (a trained experiments.train_action workdir)")
+  d.add_argument("--checkpoint", default="", help="the train_action workdir")
+  d.add_argument("--reimagine_every", type=int, default=0,
+                 help="re-imagine from the current frame every K steps (0: once, at reset)")
+  d.add_argument("--wm_sampler", default="", help="override the world model's sampler: "
+                 "student | teacher")
+  d.add_argument("--wm_steps", type=int, default=0, help="override its sampling steps")
+  d.add_argument("--oracle_demos", default="",
+                 help="collected expert demos: imagine with their keyframes (oracle ablation)")
+  d.add_argument("--no_ensemble", action="store_true",
+                 help="run each chunk open loop instead of ACT's temporal ensembling")
   args = p.parse_args(argv)
+  if args.policy == "d4m" and not args.checkpoint:
+    p.error("--policy d4m needs --checkpoint DIR (an experiments.train_action workdir)")
   if args.batch_size and jax.default_backend() == "cpu" and args.batch_size > 128:
     p.error("--batch_size > 128 on CPU: a vmapped MJX step at B=256 deadlocked on XLA-CPU")
   return args
@@ -67,8 +83,32 @@ def _cameras(args) -> tuple[str, ...]:
   return () if args.cameras == "none" else tuple(c for c in args.cameras.split(",") if c)
 
 
+# `--suite all`: the four LIBERO suites the paper reports (other registered suites, e.g. the
+# colour-referring one, are evaluated by name).
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+def libero_suites() -> list[str]:
+  """What ``--suite all`` means: the registered LIBERO suites, in the paper's order."""
+  return [s for s in LIBERO_SUITES if s in mjx_envs.list_suites()]
+
+
 def _suites(name: str) -> list[str]:
-  return mjx_envs.list_suites() if name == "all" else [name]
+  return libero_suites() if name == "all" else [name]
+
+
+def _factory(args):
+  """`factory(env) -> policy` for --policy (the trained d4m policy loads its checkpoint)."""
+  if args.policy != "d4m":
+    return rollout.policy_factory(args.policy)
+  from experiments import act_policy  # pylint: disable=import-outside-toplevel
+
+  factory = act_policy.make_factory(
+    args.checkpoint, reimagine_every=args.reimagine_every, max_steps=args.max_steps,
+    sampler=args.wm_sampler or None, num_steps=args.wm_steps or None,
+    ensemble=not args.no_ensemble, oracle_demos=args.oracle_demos)
+  print(act_policy.describe(factory), flush=True)
+  return factory
 
 
 def _save_videos(directory: str, result: evaluation.TaskResult) -> list[str]:
@@ -87,7 +127,7 @@ def run(args: argparse.Namespace) -> dict:
   if args.xla_cache:
     jax.config.update("jax_compilation_cache_dir", args.xla_cache)
   tasks = [int(t) for t in args.tasks.split(",") if t.strip()] or None
-  factory = rollout.policy_factory(args.policy)
+  factory = _factory(args)
   overrides = {"render_cameras": _cameras(args), "image_size": args.image_size,
                "libero_image_convention": args.libero_image_convention}
   dev = jax.devices()[0]
@@ -115,7 +155,8 @@ def run(args: argparse.Namespace) -> dict:
   out = evaluation.results_to_json(
     results, num_noop=args.num_noop, policy=args.policy, trials=args.trials, seed=args.seed,
     device=f"{dev.device_kind} ({dev.platform})", jax_version=jax.__version__,
-    cameras=list(overrides["render_cameras"]), wall_time_s=round(time.perf_counter() - start, 2))
+    cameras=list(overrides["render_cameras"]), wall_time_s=round(time.perf_counter() - start, 2),
+    **({"checkpoint": os.path.abspath(args.checkpoint)} if args.checkpoint else {}))
   if args.json:
     evaluation.write_json(args.json, out)
     print(f"wrote {args.json}")

@@ -14,6 +14,10 @@ success rate the table counts how the failures ended, from the recorded object t
   held_at_end  still in the hand when time ran out (slow, or stuck before the place)
   off_target   lifted, then let go or dropped where the goal does not hold
 `--json` writes per-task rates, failure counts and every trial's outcome (atomically).
+`--solver_iterations N` raises the Newton iteration cap of the env's physics (default: the
+arena's 8) for this process only: an A/B check of whether a failure is a contact blow-up of the
+unconverged solver (see `mjx_envs.tasks.init_states`: the same cap ejected stacked objects while
+settling in C MuJoCo).
 The evaluation harness (`python -m experiments.evaluate --policy expert`) gives the same success
 rates without the diagnostics.
 """
@@ -35,6 +39,7 @@ import numpy as np  # noqa: E402
 import mjx_envs  # noqa: E402
 from mjx_envs import experts, rollout  # noqa: E402
 from mjx_envs.tasks import init_states, suites  # noqa: E402
+from experiments import evaluate  # noqa: E402
 
 LIFT_HEIGHT = 0.02  # m above the start height that counts as lifted
 HELD_DISTANCE = 0.06  # m between the object origin and the grip site that counts as held
@@ -51,6 +56,10 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--deterministic", action="store_true", help="expert without randomisation")
   p.add_argument("--json", default="", help="write the results here")
   p.add_argument("--xla_cache", default="", help="persistent XLA compilation cache directory")
+  p.add_argument("--init_dir", default=init_states.INIT_DIR,
+                 help="root of <suite>/<task>.npy initial states (e.g. a make_init_states --out)")
+  p.add_argument("--solver_iterations", type=int, default=0,
+                 help="Newton iteration cap of the physics (0: the env's own, 8)")
   args = p.parse_args(argv)
   if jax.default_backend() == "cpu" and args.states > 128:
     p.error("--states > 128 on CPU: a vmapped MJX step at B=256 deadlocked on XLA-CPU")
@@ -110,18 +119,25 @@ def _groups(suite: str, task_ids: list[int]):
 
 
 def sweep_suite(suite: str, task_ids: list[int], states: int, seed: int,
-                deterministic: bool) -> list[dict]:
-  """Runs the expert on the first `states` initial states of each task; returns per-task rows."""
+                deterministic: bool, solver_iterations: int = 0,
+                init_dir: str = init_states.INIT_DIR) -> list[dict]:
+  """Runs the expert on the first `states` initial states of each task; returns per-task rows.
+
+  `solver_iterations` > 0 overrides the Newton cap of the (process-wide cached) scene models.
+  """
   names = suites.get_suite(suite).tasks
   out = []
   for group in _groups(suite, task_ids):
+    if solver_iterations > 0:
+      suites.scene(suite, names[group[0]]).mj_model.opt.iterations = solver_iterations
     env = mjx_envs.load(f"{suite}/{names[group[0]]}", render_cameras=())
     expert = experts.make_expert(env, randomize=not deterministic)
     fn = rollout.make_rollout(env, expert, max_steps=env.config.episode_length,
                               record=_record(expert))
     for i in group:
       t0 = time.time()
-      table = init_states.load(init_states.path_for(suite, names[i]), env.scene.state_size)
+      table = init_states.load(init_states.path_for(suite, names[i], init_dir),
+                               env.scene.state_size)
       n = min(states, table.shape[0])
       rows = jnp.asarray(table[:n], jnp.float32)
       result = fn(rows, jnp.arange(n, dtype=jnp.int32), jax.random.PRNGKey(seed + i))
@@ -170,7 +186,7 @@ def main(argv=None) -> int:
   if args.xla_cache:
     jax.config.update("jax_compilation_cache_dir", args.xla_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-  suite_names = mjx_envs.list_suites() if args.suite == "all" else [args.suite]
+  suite_names = evaluate.libero_suites() if args.suite == "all" else [args.suite]
   rows = []
   for suite in suite_names:
     n_tasks = len(suites.get_suite(suite).tasks)
@@ -179,11 +195,14 @@ def main(argv=None) -> int:
     if bad:
       print(f"--tasks {bad}: {suite} has tasks 0..{n_tasks - 1}", file=sys.stderr)
       return 2
-    rows += sweep_suite(suite, ids, args.states, args.seed, args.deterministic)
+    rows += sweep_suite(suite, ids, args.states, args.seed, args.deterministic,
+                        args.solver_iterations, args.init_dir)
   print(format_table(rows))
   if args.json:
-    evaluation.write_json(args.json, {"backend": jax.default_backend(), "seed": args.seed,
-                           "deterministic": args.deterministic, "tasks": rows})
+    evaluation.write_json(args.json, {
+      "backend": jax.default_backend(), "seed": args.seed, "deterministic": args.deterministic,
+      "solver_iterations": args.solver_iterations or None, "init_dir": args.init_dir,
+      "tasks": rows})
     print(f"wrote {args.json}")
   return 0
 

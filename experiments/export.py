@@ -1,13 +1,15 @@
 """Exports a trained model as an upstream PyTorch state dict (safetensors, optionally ``.pt``).
 
   python -m experiments.export --checkpoint DIR --out model.safetensors \
-      [--model dit|tokenizer] [--step N] [--ema | --raw] [--dtype fp32|bf16] [--pt model.pt]
+      [--model dit|tokenizer|act] [--step N] [--ema | --raw] [--dtype fp32|bf16] [--pt model.pt]
 
 ``DIR`` is a checkpoint directory (or a run workdir holding ``ckpt/``) written by
 ``experiments.adapt``, ``experiments.train_tokenizer`` or ``experiments.import_weights``. The DiT
 is written with the Cosmos-Predict2 names (``net.`` prefix, Linear weights ``[out, in]``, blocks
 unstacked to ``blocks.i.*``), loadable by the official pipeline (``--dit_path``); the tokenizer
-with the Wan2.1 VAE names. EMA weights are exported when the checkpoint has them (``--raw`` for
+with the Wan2.1 VAE names, the action model with our LeRobot-style ACT names
+(``d4m_jax.act.upstream_names``; ``d4m_jax.act.torch_module.load_exported`` runs the file in
+PyTorch). EMA weights are exported when the checkpoint has them (``--raw`` for
 the trained parameters). ``model.json`` beside the output records the config, source and step.
 """
 

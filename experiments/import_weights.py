@@ -3,6 +3,8 @@
   python -m experiments.import_weights --from model-480p-16fps.pt --preset cosmos_2b --out DIR
   python -m experiments.import_weights --model tokenizer --preset wan2.1 \
       --from Wan2.1_VAE.safetensors --out DIR
+  python -m experiments.import_weights --model act --preset act_base --from act.safetensors \
+      --out DIR
 
 Reads a ``.pt`` state dict (``net.*``, with or without ``net_ema.*``: EMA is taken when present,
 ``--noema`` for ``net.*``), a ``.safetensors`` or a ``.npz`` file; buffers (``pos_embedder.*``,

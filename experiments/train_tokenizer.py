@@ -233,8 +233,10 @@ def run(config, workdir: str, log_fn=None) -> dict:
     )
     params = _restore_params(workdir, init_fn, optimizer, mesh, rules, config.trainer.seed)
     with shd.use_mesh(mesh, rules):
-      stats = latent_statistics(
-        graphdef, params, [train_data.batch(i) for i in range(config.eval.stats_batches)])
+      # Whole frames: the statistics must describe the latents that will be encoded (whole
+      # 64 x 64 frames give 8 x 8 latents), not those of training crops, which are all border.
+      stats = latent_statistics(graphdef, params, [
+        train_data.batch(i, crop=False) for i in range(config.eval.stats_batches)])
       if config.model.measure_latent_stats:
         # The trained tokenizer normalises with its own statistics, as Wan2.1 does with its.
         model_cfg = model_cfg.replace(

@@ -1,14 +1,17 @@
-"""Tabletop and floor arenas (LIBERO's `Libero_Tabletop_Manipulation` / `..._Floor_...`).
+"""LIBERO's arenas: tabletop, floor, living room and study (`Libero_*_Manipulation` classes).
 
 `make_arena(kind)` returns a fresh `mujoco.MjSpec` holding the physics options, one directional
-light, a floor plane, the table (tabletop only) and the `agentview` camera; then
+light, a floor plane, the table (every kind but the floor) and the `agentview` camera; then
 `robot.panda.add_panda` places the robot at `robot_base_pose(kind)` and the task code adds fixtures
 and objects.
 
 Geometry and cameras follow `shared/specs/libero.md` section 2: the tabletop's table is
 1.0 x 1.2 x 0.05 m with its top surface at z = 0.90 (body `table` at the box centre z = 0.875, the
 frame LIBERO's table-region sites are placed from), robot base at (-0.66, 0, 0.912), mounted; the
-floor arena has no table and the robot stands on the ground at (-0.6, 0, 0). agentview poses (world
+floor arena has no table and the robot stands on the ground at (-0.6, 0, 0); the living room's table
+is 0.70 x 1.6 x 0.024 m with its top at 0.41 (robot unmounted at (-0.51, 0, 0.42)), the study's is
+the tabletop's table centred at x = -0.2 with its top at 0.867 (robot mounted at (-0.75, 0, 0.912)).
+All table arenas name their table body `table`. agentview poses (world
 frame, wxyz) and fovy 45 are LIBERO's, so images are framed the same way.
 
 Physics options. Candidates were compared on the Panda + box scene (`robot.scene`) with a scripted
@@ -51,8 +54,8 @@ import numpy as np
 
 from mjx_envs import collision
 
-ArenaKind = Literal["tabletop", "floor"]
-KINDS: tuple[str, ...] = ("tabletop", "floor")
+ArenaKind = Literal["tabletop", "floor", "living_room", "study"]
+KINDS: tuple[str, ...] = ("tabletop", "floor", "living_room", "study")
 
 TIMESTEP = 0.002
 
@@ -67,10 +70,23 @@ AGENTVIEW_FOVY = 45.0
 _ROBOT_BASE = {
   "tabletop": ((-0.66, 0.0, 0.912), (1.0, 0.0, 0.0, 0.0), True),
   "floor": ((-0.6, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), False),
+  # LIBERO-10/90 scenes (libero.md section 2): the living room's robot stands without a mount at
+  # the height of its low table; the study's is mounted behind a table shifted 0.2 m towards it.
+  "living_room": ((-0.51, 0.0, 0.42), (1.0, 0.0, 0.0, 0.0), False),
+  "study": ((-0.75, 0.0, 0.912), (1.0, 0.0, 0.0, 0.0), True),
 }
 _AGENTVIEW = {
   "tabletop": ((0.6586, 0.0, 1.6104), (0.638, 0.305, 0.305, 0.638)),
   "floor": ((0.8966, 0.0, 0.65), (0.618, 0.343, 0.343, 0.618)),
+  "living_room": ((0.6066, 0.0, 0.96), (0.618, 0.343, 0.343, 0.618)),
+  "study": ((0.4586, 0.0, 1.6104), (0.638, 0.305, 0.305, 0.638)),
+}
+# Table of each table arena: full size [m] and the centre of its top surface (libero.md section 2,
+# robosuite's `table_full_size` / `table_offset`). The kitchen scenes use the tabletop arena.
+_TABLES = {
+  "tabletop": (TABLE_SIZE, (0.0, 0.0, TABLE_TOP_Z)),
+  "living_room": ((0.70, 1.6, 0.024), (0.0, 0.0, 0.41)),
+  "study": ((1.0, 1.2, 0.05), (-0.2, 0.0, 0.867)),
 }
 
 TABLE_RGBA = (0.70, 0.55, 0.40, 1.0)
@@ -86,11 +102,17 @@ def _check_kind(kind: str) -> None:
     raise ValueError(f"unknown arena kind {kind!r}; expected one of {KINDS}")
 
 
+def has_table(kind: ArenaKind) -> bool:
+  """Whether objects rest on a table (every arena but the floor)."""
+  _check_kind(kind)
+  return kind in _TABLES
+
+
 def robot_base_pose(kind: ArenaKind) -> tuple[tuple[float, ...], tuple[float, ...], bool]:
   """Where LIBERO puts the robot in this arena.
 
   Args:
-    kind: "tabletop" or "floor".
+    kind: one of `KINDS`.
 
   Returns:
     `(pos, quat_wxyz, mounted)`: pass them to `mjx_envs.robot.panda.add_panda`.
@@ -129,8 +151,9 @@ def make_arena(kind: ArenaKind) -> mujoco.MjSpec:
   """Builds an arena spec: options, light, floor, (table), agentview camera.
 
   Args:
-    kind: "tabletop" (table + mounted robot, LIBERO-Spatial/Goal) or "floor" (robot on the ground,
-      LIBERO-Object).
+    kind: "tabletop" (table + mounted robot, LIBERO-Spatial/Goal and the kitchen scenes), "floor"
+      (robot on the ground, LIBERO-Object), "living_room" (low 0.70 x 1.6 m table, robot without
+      a mount) or "study" (the tabletop's table shifted to x = -0.2, top at 0.867 m).
 
   Returns:
     A new, uncompiled `mujoco.MjSpec`.
@@ -157,21 +180,23 @@ def make_arena(kind: ArenaKind) -> mujoco.MjSpec:
     name=FLOOR_GEOM, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05], rgba=FLOOR_RGBA,
     group=collision.GROUP_VISIBLE,
   )
-  # Under a table the gripper cannot reach the floor (shoulder 1.25 m up, reach 0.86 m): only
-  # objects that fall off need it, which saves three gripper pairs.
-  floor_category = collision.Category.FLOOR if kind == "tabletop" else collision.Category.STATIC
+  # Under a table the gripper cannot reach the floor (shoulder 1.25 m up, reach 0.86 m; in the
+  # living room 0.75 m up, and the table is in the way): only objects that fall off need it, which
+  # saves three gripper pairs.
+  floor_category = collision.Category.FLOOR if has_table(kind) else collision.Category.STATIC
   collision.apply(floor, floor_category)
 
-  if kind == "tabletop":
-    lx, ly, lz = (s / 2 for s in TABLE_SIZE)
-    table = world.add_body(name=TABLE_BODY, pos=[0, 0, TABLE_TOP_Z - lz])
+  if has_table(kind):
+    size, (tx, ty, top_z) = _TABLES[kind]
+    lx, ly, lz = (s / 2 for s in size)
+    table = world.add_body(name=TABLE_BODY, pos=[tx, ty, top_z - lz])
     top = table.add_geom(
       name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=[lx, ly, lz], rgba=TABLE_RGBA,
       group=collision.GROUP_VISIBLE, friction=[1.0, 0.005, 1e-4],
     )
     collision.apply(top, collision.Category.STATIC)
     # Visual legs from the floor to the underside of the top.
-    leg_half = (TABLE_TOP_Z - 2 * lz) / 2
+    leg_half = (top_z - 2 * lz) / 2
     for sx in (-1, 1):
       for sy in (-1, 1):
         leg = table.add_geom(
@@ -189,7 +214,7 @@ def make_arena(kind: ArenaKind) -> mujoco.MjSpec:
 def table_top_z(kind: ArenaKind) -> float:
   """Height of the surface objects rest on: the table top, or the floor (0)."""
   _check_kind(kind)
-  return TABLE_TOP_Z if kind == "tabletop" else 0.0
+  return _TABLES[kind][1][2] if has_table(kind) else 0.0
 
 
 def agentview_pitch_deg(kind: ArenaKind) -> float:

@@ -81,7 +81,8 @@ def default_batch_size() -> int:
 
 @dataclasses.dataclass(frozen=True)
 class Video:
-  """A recorded rollout: frames [T, H, 2 W, 3] uint8 (agentview | wrist), upright."""
+  """A recorded rollout: frames [T, H, 2 W, 3] uint8 (agentview | wrist), upright; [T, H, 3 W, 3]
+  (agentview | wrist | the policy's panel) for a policy with `video_panel`."""
 
   init_index: int
   success: bool
@@ -182,6 +183,16 @@ def _video_recorder(env: MjxEnv, worlds: int, size: int):
   return frames
 
 
+def _panel_frames(panel: np.ndarray, num_frames: int, size: int) -> np.ndarray:
+  """[K, h, w, 3] keyframes -> [num_frames, size, size, 3]: frame t shows keyframe t K // T
+  (nearest-neighbour resized; mjx_envs has no image library)."""
+  k, h, w = panel.shape[:3]
+  pick = np.minimum(np.arange(num_frames) * k // max(num_frames, 1), k - 1)
+  rows = np.arange(size) * h // size
+  cols = np.arange(size) * w // size
+  return panel[pick][:, rows][:, :, cols]
+
+
 def evaluate_task(
   env: MjxEnv,
   policy: Any,
@@ -206,7 +217,10 @@ def evaluate_task(
     num_noop: settle steps before the policy.
     seed: PRNG seed (chunk c of task t uses `fold_in(fold_in(PRNGKey(seed), t), c)`).
     batch_size: worlds per compiled batch (default `min(trials, default_batch_size())`).
-    video_worlds: record agentview | wrist frames of the first this-many trials.
+    video_worlds: record agentview | wrist frames of the first this-many trials. A policy with
+      `video_panel(carry) -> [B, K, h, w, 3] uint8` (e.g. the keyframes it imagined) gets a
+      third panel: at video frame t of T, its frame floor(t K / T), so K keyframes of the whole
+      task play alongside the real episode.
     video_size: square side of each camera in the videos.
     task_id: stored in the result.
     cache: a dict shared across calls: tasks with the same `rollout.structure_key` and the same
@@ -253,10 +267,16 @@ def evaluate_task(
     if c == 0 and video_worlds > 0:
       frames = np.asarray(out.records)  # [T, V, H, 2W, 3]
       last = np.asarray(draw(out.final_state.data))  # the state ending each episode
+      panel = None
+      if callable(getattr(policy, "video_panel", None)):
+        panel = policy.video_panel(out.final_carry)
+        panel = None if panel is None else np.asarray(panel)
       for v in range(min(video_worlds, chunk.size)):
         n = int(steps[0][v])
-        videos.append(Video(int(chunk[v]), bool(success[0][v]),
-                            np.concatenate([frames[:n, v], last[v:v + 1]], axis=0)))
+        clip = np.concatenate([frames[:n, v], last[v:v + 1]], axis=0)
+        if panel is not None:
+          clip = np.concatenate([clip, _panel_frames(panel[v], len(clip), video_size)], axis=2)
+        videos.append(Video(int(chunk[v]), bool(success[0][v]), clip))
   base = env.unwrapped
   suite, task = str(getattr(base, "suite", "")), str(getattr(base, "task", type(base).__name__))
   return TaskResult(

@@ -42,6 +42,12 @@ class Policy(Protocol):
   `init(obs, key)` returns the carry for a fresh batch of episodes (any pytree; `()` if none);
   `__call__(carry, obs, key)` returns `(carry, action)` with action [B, action_size] in [-1, 1].
   Both must be traceable (they run inside `jax.jit` / `lax.while_loop`).
+
+  A policy with weights should also have `params` (a pytree of arrays) and `bind(params) ->
+  policy` (the same policy on other, possibly traced, arrays): `Rollout` then passes the weights
+  to its jitted program as an argument. Arrays a jitted function merely closes over are embedded
+  in the program as constants, which for a world model of billions of parameters makes compiling
+  slow, memory-hungry, and can exceed the 2 GB program limit.
   """
 
   def init(self, obs: dict[str, jax.Array], key: jax.Array) -> Any:
@@ -216,6 +222,7 @@ class RolloutResult:
       meaningful for world b.
     final_state: the batched State after the last step; a successful world stays at the state in
       which success was first seen.
+    final_carry: the policy's carry after the last step (e.g. what it imagined).
   """
 
   success: jax.Array
@@ -223,6 +230,7 @@ class RolloutResult:
   num_policy_steps: jax.Array
   records: Any
   final_state: State
+  final_carry: Any = None
 
 
 def success_of(state: State) -> jax.Array:
@@ -301,7 +309,13 @@ class Rollout:
     self._noop = np.asarray(noop_action, np.float32)
     self._record = record
     self.reset = jax.jit(functools.partial(reset_batch, env))
-    self.run = jax.jit(self.loop)
+    # Weights of a policy with `params` / `bind` go in as an argument, not as constants.
+    self._params = getattr(self.policy, "params", None) if hasattr(self.policy, "bind") else None
+    self._run = jax.jit(self.loop)
+
+  def run(self, state: State, key: jax.Array) -> RolloutResult:
+    """The compiled settle + policy loop from a batched reset state."""
+    return self._run(state, key, self._params)
 
   def __call__(self, rows: jax.Array, init_index: jax.Array, key: jax.Array) -> RolloutResult:
     """Resets B worlds to `rows` [B, state_size] (`init_index` [B] int32) and rolls them out."""
@@ -309,9 +323,16 @@ class Rollout:
     rows = jnp.asarray(rows, jnp.float32)
     return self.run(self.reset(rows, jnp.asarray(init_index, jnp.int32), reset_key), run_key)
 
-  def loop(self, state: State, key: jax.Array) -> RolloutResult:
-    """The settle + policy loop from a batched reset state (traceable; `run` is its jit)."""
-    env, policy, record, num_noop = self.env, self.policy, self._record, self.num_noop
+  def loop(self, state: State, key: jax.Array, params: Any = None) -> RolloutResult:
+    """The settle + policy loop from a batched reset state (traceable; `run` is its jit).
+
+    Args:
+      state: batched reset state.
+      key: PRNG key.
+      params: the policy's weights for `policy.bind` (None: the policy as given).
+    """
+    policy = self.policy if params is None else self.policy.bind(params)
+    env, record, num_noop = self.env, self._record, self.num_noop
     max_steps, total = self.max_steps, self.num_noop + self.max_steps
     b, a = state.reward.shape[0], env.action_size
     init_key, policy_key = jax.random.split(key)
@@ -350,9 +371,9 @@ class Rollout:
       return i + 1, state, carry, done | hit, steps, records
 
     init = (jnp.int32(0), state, carry, jnp.zeros(b, bool), jnp.zeros(b, jnp.int32), records)
-    i, state, _, done, steps, records = jax.lax.while_loop(cond, body, init)
+    i, state, carry, done, steps, records = jax.lax.while_loop(cond, body, init)
     return RolloutResult(success=done, steps=steps, num_policy_steps=jnp.maximum(i - num_noop, 0),
-                         records=records, final_state=state)
+                         records=records, final_state=state, final_carry=carry)
 
 
 def make_rollout(env: MjxEnv, policy: Any, **kwargs: Any) -> Rollout:

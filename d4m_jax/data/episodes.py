@@ -304,12 +304,14 @@ class EpisodeDataset:
     if idx.size and (idx.min() < 0 or idx.max() >= info.num_steps):
       raise IndexError(f"{info.file}: /data/{info.demo}: step indices must be in [0, "
                        f"{info.num_steps}), got [{idx.min()}, {idx.max()}]")
-    # h5py's fancy indexing needs increasing, unique indices: read those, then expand.
+    # Each distinct step is read once, one row at a time: h5py's fancy indexing (ds[[...]])
+    # builds a point selection that was ~65x slower than per-row reads for 9 frames.
     unique, inverse = np.unique(idx, return_inverse=True)
     with self._lock:
       _, demo = self._demo(int(i))
-      rows = demo["obs"][camera][unique] if unique.size else np.zeros(
-        (0,) + demo["obs"][camera].shape[1:], np.uint8)
+      ds = demo["obs"][camera]
+      rows = (np.stack([ds[int(j)] for j in unique]) if unique.size
+              else np.zeros((0,) + ds.shape[1:], np.uint8))
     out = rows[inverse]
     return np.ascontiguousarray(out[:, ::-1] if info.flip else out)
 

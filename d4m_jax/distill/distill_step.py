@@ -34,7 +34,6 @@ from d4m_jax import sharding as shd
 from d4m_jax.distill import adversarial_losses as adv
 from d4m_jax.distill import discriminator as disc
 from d4m_jax.distill.distill_state import DistillState
-from d4m_jax.training import ema as ema_lib
 from d4m_jax.training import optimizer as optim_lib
 from d4m_jax.training import train_step as step_lib
 from d4m_jax.training import world_model_loss as wml
@@ -164,13 +163,11 @@ def make_distill_step(
                                                         has_aux=True)(
         heads_graphdef, state.d_params, real_feats, fake_feats, weights)
     with jax.named_scope("optimizers"):
-      g_updates, g_opt_state = g_optimizer.update(g_grads, state.g_opt_state, state.g_params)
-      g_params = optax.apply_updates(state.g_params, g_updates)
-      d_updates, d_opt_state = d_optimizer.update(d_grads, state.d_opt_state, state.d_params)
-      d_params = optax.apply_updates(state.d_params, d_updates)
-    g_ema = state.g_ema
-    if g_ema is not None:
-      g_ema = ema_lib.update_ema(g_ema, g_params, state.step, ema_gamma)
+      g_params, g_opt_state, g_ema = step_lib.apply_update(
+        g_optimizer, g_grads, state.g_opt_state, state.g_params, state.g_ema, state.step,
+        ema_gamma)
+      d_params, d_opt_state, _ = step_lib.apply_update(
+        d_optimizer, d_grads, state.d_opt_state, state.d_params)
     metrics = dict(metrics)
     metrics["distill/d_loss"] = d_loss
     metrics.update({f"d/{k}": v for k, v in d_metrics.items()})

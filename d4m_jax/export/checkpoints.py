@@ -26,7 +26,9 @@ from flax import nnx
 from d4m_jax.export import families
 from d4m_jax.training import checkpoint as ckpt_lib
 
-WEIGHTS = ("ema", "params")
+# Parameter copies, in the order picked by default: a training state's, then the generator's of a
+# distillation state (``d4m_jax.distill.distill_state.DistillState``).
+WEIGHTS = ("ema", "params", "g_ema", "g_params")
 IMPORTED_KIND = "imported"  # meta["kind"] of checkpoints written by ``write_params``
 
 
@@ -51,7 +53,8 @@ def config_from_meta(
   Raises:
     ValueError: neither the metadata nor ``preset`` names a preset.
   """
-  model = dict(meta_config.get("model") or {})
+  # A distillation run records its DiT under config.teacher.model (the student shares it).
+  model = dict(meta_config.get("model") or (meta_config.get("teacher") or {}).get("model") or {})
   preset = preset or model.get("preset")
   if not preset:
     raise ValueError("the checkpoint metadata has no config.model.preset; pass --preset")
@@ -70,7 +73,7 @@ def _stored_tree(step_dir: str) -> dict:
   return meta.item_metadata.tree
 
 
-def _check_stored(stored: Any, abstract: Any, where: str, preset: str) -> None:
+def _check_stored(stored: Any, abstract: Any, where: str, what: str) -> None:
   # The same key-path flattening CheckpointManager.restore compares with, so names agree.
   got = {k: tuple(getattr(v, "shape", ())) for k, v in ckpt_lib._flat_by_path(stored).items()}
   want = {k: tuple(v.shape) for k, v in ckpt_lib._flat_by_path(abstract).items()}
@@ -81,7 +84,7 @@ def _check_stored(stored: Any, abstract: Any, where: str, preset: str) -> None:
                for k, s in want.items() if k in got and got[k] != s]
   if problems:
     raise ValueError(
-      f"{where} does not match preset {preset!r}: {len(problems)} problem(s)\n"
+      f"{where} does not match {what}: {len(problems)} problem(s)\n"
       + "\n".join(problems)
     )
 
@@ -100,7 +103,8 @@ def read_weights(
     directory: a checkpoint directory or a run workdir (with ``ckpt/``).
     family: the model family stored there.
     step: the step to read (default: the latest).
-    weights: ``"ema"``, ``"params"`` or None (EMA when the checkpoint has one, else params).
+    weights: ``"ema"``, ``"params"``, ``"g_ema"``, ``"g_params"`` (a distilled student), or
+      None: the first of those the checkpoint has.
     preset: overrides the preset recorded in the checkpoint.
 
   Returns:
@@ -114,8 +118,43 @@ def read_weights(
   directory = resolve_directory(directory)
   with ckpt_lib.CheckpointManager(directory, async_save=False) as mngr:
     meta = mngr.restore_metadata(step)
-  step = int(meta["step"])
   cfg, preset = config_from_meta(family, meta.get("config") or {}, preset)
+  params, info = read_param_tree(directory, family.abstract_params(cfg), step=int(meta["step"]),
+                                 weights=weights, what=f"preset {preset!r}")
+  return params, cfg, dict(info, preset=preset)
+
+
+def read_param_tree(
+  directory: str | os.PathLike,
+  abstract: Any,
+  *,
+  step: int | None = None,
+  weights: str | None = None,
+  what: str = "the model",
+) -> tuple[Any, dict[str, Any]]:
+  """One parameter copy of a checkpoint, restored onto ``abstract`` as host NumPy arrays.
+
+  The model-agnostic part of ``read_weights`` for callers that know their model's abstract
+  parameters already (e.g. the action model, whose config travels in its own model card).
+
+  Args:
+    directory: a checkpoint directory or a run workdir (with ``ckpt/``).
+    abstract: ``nnx.State`` of ``ShapeDtypeStruct`` (the model's ``init_abstract``).
+    step: default the latest.
+    weights: one of ``WEIGHTS``, or None for the first the checkpoint has.
+    what: how errors name the expected model.
+
+  Returns:
+    ``(params, {"checkpoint", "step", "weights"})``.
+
+  Raises:
+    FileNotFoundError: no checkpoint / no such step.
+    ValueError: the requested copy is absent, or stored shapes differ (every leaf listed).
+  """
+  directory = resolve_directory(directory)
+  if step is None:
+    with ckpt_lib.CheckpointManager(directory, async_save=False) as mngr:
+      step = int(mngr.restore_metadata(None)["step"])
   stored = _stored_tree(os.path.join(directory, str(step)))
   present = [w for w in WEIGHTS if stored.get(w) is not None]
   if weights is None:
@@ -126,16 +165,14 @@ def read_weights(
     raise ValueError(
       f"{directory}/{step}: no {weights!r} weights in the checkpoint (it has {present or 'none'})"
     )
-  abstract = family.abstract_params(cfg)
-  _check_stored(stored[weights], abstract, f"{directory}/{step} {weights!r}", preset)
+  _check_stored(stored[weights], abstract, f"{directory}/{step} {weights!r}", what)
   item = {weights: abstract}
   restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), item)
   restored = ocp.PyTreeCheckpointer().restore(
     os.path.join(directory, str(step), ckpt_lib.STATE_ITEM),
     args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args, partial_restore=True),
   )
-  info = {"checkpoint": directory, "step": step, "weights": weights, "preset": preset}
-  return restored[weights], cfg, info
+  return restored[weights], {"checkpoint": directory, "step": step, "weights": weights}
 
 
 def write_params(

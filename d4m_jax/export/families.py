@@ -4,8 +4,9 @@ A ``ModelFamily`` bundles what the generic exporter and importer need to know ab
 how to build its config from a preset, its abstract parameters, the upstream names and shapes,
 how to stream our parameters out in upstream layout, and how to read (and check) a file. The
 DiT uses ``d4m_jax.export.upstream_names`` (Cosmos-Predict2 ``net.*`` names), the tokenizer
-``d4m_jax.tokenizer.upstream_names`` (Wan2.1 VAE names). Adding a model (the action model) is one
-more ``ModelFamily`` in ``FAMILIES`` built on that model's name mapping.
+``d4m_jax.tokenizer.upstream_names`` (Wan2.1 VAE names), the action model
+``d4m_jax.act.upstream_names`` (our LeRobot-style ACT names, run by ``d4m_jax.act.torch_module``).
+Adding a model is one more ``ModelFamily`` in ``FAMILIES`` built on that model's name mapping.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import jax
 import numpy as np
 from flax import nnx
 
+from d4m_jax.act import config as act_config
+from d4m_jax.act import model as act_model
+from d4m_jax.act import upstream_names as act_names
 from d4m_jax.export import tensor_files
 from d4m_jax.export import upstream_names as dit_names
 from d4m_jax.models import dit, dit_config
@@ -136,7 +140,34 @@ TOKENIZER = ModelFamily(
   read=_tok_read,
 )
 
-FAMILIES: Mapping[str, ModelFamily] = {f.name: f for f in (DIT, TOKENIZER)}
+
+def _act_config(preset: str, overrides: Mapping[str, Any]):
+  # ConfigDict / JSON overrides carry lists where ActConfig holds tuples (cameras, channels);
+  # experiments.train_action leaves unset slots None.
+  return act_config.get_config(preset, **{k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in overrides.items() if v is not None})
+
+
+def _act_read(f: tensor_files.StateDictFile, cfg, use_ema: bool | None, keep_dtype: bool):
+  del keep_dtype  # small model: always float32, the action model's param dtype
+  if use_ema:
+    raise StateDictError(f"{f.path}: exported action-model state dicts have no EMA copy")
+  act_names.check_state_dict(f.shapes(), cfg, source=f.path)  # shapes only: no tensor read yet
+  return act_names.from_torch_state_dict(dict(f.items()), cfg, source=f.path)
+
+
+ACT = ModelFamily(
+  name="act",
+  default_preset="act_base",
+  make_config=_act_config,
+  abstract_params=lambda cfg: act_model.init_abstract(cfg)[1],
+  upstream_shapes=lambda cfg: {m.upstream: m.upstream_shape for m in act_names.mappings(cfg)},
+  iter_upstream=lambda params, cfg, dtype: iter(act_names.to_torch_state_dict(params, cfg, dtype)
+                                                .items()),
+  read=_act_read,
+)
+
+FAMILIES: Mapping[str, ModelFamily] = {f.name: f for f in (DIT, TOKENIZER, ACT)}
 
 
 def get_family(name: str) -> ModelFamily:

@@ -167,12 +167,16 @@ class EpisodeVideoClips:
       x = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x])
     return np.ascontiguousarray(x)
 
-  def batch(self, step: int) -> dict[str, np.ndarray]:
-    """``{"video": [B, T, H, W, 3] uint8}``, clips drawn uniformly (seeded by seed, step)."""
+  def batch(self, step: int, crop: bool = True) -> dict[str, np.ndarray]:
+    """``{"video": [B, T, H, W, 3] uint8}``, clips drawn uniformly (seeded by seed, step).
+
+    ``crop=False`` returns the same clips as whole frames (e.g. to measure latent statistics
+    on what the tokenizer will encode, not on training crops).
+    """
     rng = np.random.default_rng([self.seed, int(step)])
     idx = rng.integers(0, self.num_clips, size=self.batch_size)
     video = np.stack([self.clip(int(i)) for i in idx])
-    return {"video": random_crops(video, self.crop, rng)}
+    return {"video": random_crops(video, self.crop if crop else None, rng)}
 
   def close(self) -> None:
     for f in self._files:
@@ -206,8 +210,9 @@ class SyntheticVideos:
   crop: int = 0
   seed: int = 0
 
-  def batch(self, step: int) -> dict[str, np.ndarray]:
-    """``{"video": [B, T, H, W, 3] uint8}`` for ``step`` (deterministic)."""
+  def batch(self, step: int, crop: bool = True) -> dict[str, np.ndarray]:
+    """``{"video": [B, T, H, W, 3] uint8}`` for ``step`` (deterministic); ``crop=False``: the
+    same clips as whole frames."""
     rng = np.random.default_rng([self.seed, 1, int(step)])
     b, t, h, w, k = self.batch_size, self.frames, self.height, self.width, self.num_shapes
     ys, xs = np.meshgrid(np.linspace(0, 1, h), np.linspace(0, 1, w), indexing="ij")
@@ -232,5 +237,5 @@ class SyntheticVideos:
         m = inside[:, j, :, :, None]
         video[:, i] = np.where(m, colour[:, j, None, None], video[:, i])
     video = np.clip(np.round(video), 0, 255).astype(np.uint8)
-    return {"video": random_crops(video, self.crop, rng)}
+    return {"video": random_crops(video, self.crop if crop else None, rng)}
 

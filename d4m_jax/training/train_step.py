@@ -32,6 +32,30 @@ def global_norm(tree) -> jax.Array:
   return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in leaves))
 
 
+def apply_update(
+  optimizer: optax.GradientTransformation,
+  grads,
+  opt_state,
+  params,
+  ema=None,
+  step: jax.Array | None = None,
+  ema_gamma: float | None = None,
+):
+  """One optimizer update and, when ``ema`` is given, the power-EMA update after it.
+
+  Shared by the world-model step and both networks of the distillation step.
+
+  Returns:
+    ``(params, opt_state, ema)``; ``ema`` is None when none was given.
+  """
+  updates, opt_state = optimizer.update(grads, opt_state, params)
+  params = optax.apply_updates(params, updates)
+  if ema is not None:
+    # Upstream updates the EMA after the optimizer step with the pre-increment iteration.
+    ema = ema_lib.update_ema(ema, params, step, ema_gamma)
+  return params, opt_state, ema
+
+
 def make_train_step(
   loss_fn: LossFn,
   optimizer: optax.GradientTransformation,
@@ -56,12 +80,8 @@ def make_train_step(
         state.params, batch, step_rng
       )
     with jax.named_scope("optimizer"):
-      updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-      params = optax.apply_updates(state.params, updates)
-    ema = state.ema
-    if ema is not None:
-      # Upstream updates the EMA after the optimizer step with the pre-increment iteration.
-      ema = ema_lib.update_ema(ema, params, state.step, ema_gamma)
+      params, opt_state, ema = apply_update(optimizer, grads, state.opt_state, state.params,
+                                            state.ema, state.step, ema_gamma)
     metrics = dict(metrics)
     metrics["train/loss"] = loss
     metrics.update(optim_lib.optimizer_metrics(opt_state))

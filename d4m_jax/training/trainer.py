@@ -143,6 +143,10 @@ def train(
       state = state.replace(ema=jax.device_put(params, shardings.ema))
     log("initialised parameters from init_params_from")
   start = int(jax.device_get(state.step))
+  if start >= config.num_steps:  # a finished run: no step to compile
+    log(f"already at step {start} of {config.num_steps}: nothing to train")
+    ckpt.close()
+    return {"step": start}
 
   first = dataset.batch(start)
   b_shardings = step_lib.batch_sharding(

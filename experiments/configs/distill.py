@@ -108,9 +108,7 @@ def get_config(variant: str = "cpu") -> ml_collections.ConfigDict:
   c = _base()
   if variant == "cpu":
     c.tokenizer.data.height = c.tokenizer.data.width = 64
-    c.tokenizer.trainer.num_steps = 200
-    c.tokenizer.trainer.eval_every = 100
-    c.tokenizer.eval.batch_size = 2
+    c.tokenizer.eval.batch_size = 2  # the tokenizer's `tiny` recipe otherwise (its docstring)
     c.teacher.data.kind = "shards"
     c.teacher.data.text_tokens = c.pretokenize.text_length
     c.teacher.trainer.num_steps = 200
@@ -118,8 +116,10 @@ def get_config(variant: str = "cpu") -> ml_collections.ConfigDict:
     # One-GPU version of `cpu` (untested on a GPU so far): more demos, wider nets, longer runs.
     c.collect.episodes = c.collect.batch_size = 32
     c.tokenizer.data.height = c.tokenizer.data.width = 64
-    c.tokenizer.trainer.num_steps = 600
-    c.tokenizer.trainer.eval_every = 200
+    c.tokenizer.data.batch_size = 8  # whole 9-frame clips (the tiny recipe's batch 1 is for CPUs)
+    c.tokenizer.trainer.num_steps = 4000
+    c.tokenizer.optim.cycle_lengths = (4000,)  # the lr decays over the whole run
+    c.tokenizer.trainer.eval_every = 1000
     c.teacher.data.kind = "shards"
     c.teacher.data.text_tokens = c.pretokenize.text_length
     c.teacher.data.batch_size = 16

@@ -7,14 +7,20 @@
       --config.model.init_from=Wan2.1_VAE.safetensors --config.data.path=data/mjx_libero
 
 Variants:
-  tiny    the `tiny` preset (base width 16, 2,577,987 parameters) trained for 300 steps on random
-          16 x 16 crops of 9-frame 64 x 64 clips (batch 4; the VAE is fully convolutional) and
-          evaluated on whole 64 x 64 frames, whose latents are [3, 8, 8, 16]; without data.path
-          it trains on synthetic moving shapes. Sized to finish in minutes on 2 CPU cores
-          (measured 5 min of CPU time), which is a pipeline run, not a good tokenizer: it reached
-          PSNR 12.7 dB / SSIM 0.72 with near-flat reconstructions. Quality needs thousands of
-          steps on larger crops (e.g. --config.trainer.num_steps=20000 --config.data.train_crop=32
-          --config.data.batch_size=16 on a GPU).
+  tiny    the `tiny` preset at base width 8 (668,043 parameters) trained for 600 steps on whole
+          9-frame 64 x 64 clips, one clip per step, AdamW lr 5e-3 (20 warm-up steps, then linear
+          decay to 2.5e-4), L1 + 0.5 edge loss; latents [3, 8, 8, 16]; without data.path it
+          trains on synthetic moving shapes. Measured on the distill default's data (8 MJX
+          LIBERO-Spatial task-0 demos, 1 held out), on a shared 2-core CPU (2026-12-12): held-out
+          whole-frame PSNR 19.1 dB / SSIM 0.72 (2 clips; 18.4 / 0.69 on 8 held-out clips, 15.8 /
+          0.59 on the held-out demo's 9-keyframe clip), the scene clearly visible but the arm
+          blurred, at 1.5 s of CPU per step (about 10-12 min on an idle 2-core machine). The old
+          recipe (width 16, 16 x 16 crops, batch 4, lr 2e-3, 200-300 steps) gave 11.3-12.7 dB
+          with flat grey frames, below the 18.6 dB of the training set's mean image: crops hide
+          where in the (fixed) scene a pixel is, and 200 updates are too few. Eval PSNR was
+          15.7 / 17.5 / 19.1 dB after 200 / 400 / 600 steps; resuming for 300 more (schedule
+          stretched to 900) gave 19.8 dB / 0.76, so gains are slowing and 24 dB / 0.85 needs
+          far more steps (a GPU run: set optim.cycle_lengths = (trainer.num_steps,) too).
   test    `tiny` at base width 8 on 5-frame 16 x 16 clips for a few steps (CI).
   wan2.1  fine-tunes the released Wan2.1 VAE (`model.init_from`, a .safetensors / .npz / .pth
           state dict with upstream names) on 17-frame 128 x 128 clips in bf16 compute (GPU).
@@ -42,18 +48,18 @@ def _base() -> ml_collections.ConfigDict:
   c.loss.kl_weight = 1e-6  # KL per latent element
 
   c.optim = ml_collections.ConfigDict()
-  c.optim.lr = 2e-3  # constant after warm-up
+  c.optim.lr = 5e-3  # peak, after warm-up; then linear decay to f_min at the last step
   c.optim.b1 = 0.9
   c.optim.b2 = 0.99
   c.optim.eps = 1e-8
   c.optim.weight_decay = 0.0
   c.optim.clip_norm = 1.0
-  c.optim.schedule = "lambda_linear"  # linear warm-up from f_start, then f_max (= f_min)
+  c.optim.schedule = "lambda_linear"  # linear warm-up from f_start to f_max, decay to f_min
   c.optim.warm_up_steps = (20,)
-  c.optim.cycle_lengths = (10_000_000,)
+  c.optim.cycle_lengths = (600,)  # = trainer.num_steps (set together)
   c.optim.f_start = (0.01,)
   c.optim.f_max = (1.0,)
-  c.optim.f_min = (1.0,)
+  c.optim.f_min = (0.05,)
 
   c.data = ml_collections.ConfigDict()
   c.data.path = ""  # episode HDF5 file or directory; "" = synthetic moving shapes
@@ -62,8 +68,12 @@ def _base() -> ml_collections.ConfigDict:
   c.data.frame_stride = 1  # take every n-th stored frame
   c.data.height = 64  # frames are resized to this (synthetic: generated at it)
   c.data.width = 64
-  c.data.train_crop = 16  # side of the random square training crops (0: whole frames)
-  c.data.batch_size = 4  # global batch (a multiple of the data-parallel devices avoids replication)
+  # Whole frames (0), not crops: the scene is the same in every demo, and only whole frames let
+  # the zero-padded convs learn where they are and memorise it; crops must push everything
+  # through the latent (and attention / border statistics differ from the encoded frames).
+  c.data.train_crop = 0  # side of the random square training crops (0: whole frames)
+  # One clip per step: with a fixed CPU budget more (noisier) updates beat bigger batches.
+  c.data.batch_size = 1  # global batch (a multiple of the data-parallel devices avoids replication)
   c.data.holdout_demos = 1  # demos per file kept out of training for evaluation
   c.data.seed = 0
 
@@ -90,23 +100,24 @@ def _base() -> ml_collections.ConfigDict:
   ]
 
   c.trainer = ml_collections.ConfigDict()
-  c.trainer.num_steps = 300
-  c.trainer.log_every = 25
-  c.trainer.save_every = 100
+  c.trainer.num_steps = 600
+  c.trainer.log_every = 50
+  c.trainer.save_every = 200
   c.trainer.keep_checkpoints = 2
   c.trainer.async_checkpointing = True
   c.trainer.seed = 0
-  c.trainer.eval_every = 100
+  c.trainer.eval_every = 200
   return c
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
   c = _base()
   if variant == "tiny":
-    pass
+    c.model.overrides.base_dim = 8  # 668,043 parameters; 2.3x cheaper per step than width 16
   elif variant == "test":
     c.model.overrides.base_dim = 8
     c.data.frames, c.data.height, c.data.width, c.data.train_crop = 5, 16, 16, 0
+    c.data.batch_size = 4
     c.eval.batch_size = 8
     c.eval.stats_batches = 1
     c.trainer.num_steps = 4
@@ -120,6 +131,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.model.overrides.dtype = "bfloat16"  # upstream encodes in bf16; fp32 master weights
     c.optim.lr = 1e-5
     c.optim.warm_up_steps = (100,)
+    c.optim.cycle_lengths, c.optim.f_min = (10_000_000,), (1.0,)  # constant after warm-up
     c.loss.edge_weight = 0.0
     c.data.frames, c.data.height, c.data.width, c.data.train_crop = 17, 128, 128, 0
     c.data.batch_size = 8

@@ -23,6 +23,10 @@ norm is capped per phase and rate-limited per step, so trajectories are smooth s
 Per-episode randomness from the `init` key (heights, speed, place offset, gripper timing, the scale
 of a small Ornstein-Uhlenbeck drift on free-space moves) is kept in the carry; the step key drives
 the drift.
+
+Safety: every target is kept within `ExpertConfig.max_reach` of the shoulder (an object knocked out
+of the workspace must not stretch the arm into the OSC's singularity), and a world whose
+observation is not finite gets `SAFE_ACTION` and keeps its carry, so the expert never emits NaN.
 """
 
 from __future__ import annotations
@@ -34,98 +38,14 @@ from typing import Any
 from flax import struct
 import jax
 import jax.numpy as jnp
-import mujoco
 
-from mjx_envs.experts import grasps, obstacles
-from mjx_envs.robot import panda
+from mjx_envs.experts import grasps, obstacles, poses
+from mjx_envs.experts.config import (
+  APPROACH, CARRY, CLOSE, DESCEND, GRASP, LIFT, LOWER, OPEN, RELEASE, RETREAT, ExpertConfig)
+from mjx_envs.experts.spec import TaskSpec, task_spec
 
-PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
-APPROACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(len(PHASES))
-OPEN, CLOSE = -1.0, 1.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ExpertConfig:
-  """Gains, thresholds and randomisation ranges of the scripted expert (lengths in m)."""
-
-  # OSC_POSE action scale (must match the env's controller config).
-  max_dpos: float = 0.05
-  max_drot: float = 0.5
-  # Proportional gains: action = gain * error / scale (gain 1: the OSC goal is the target).
-  pos_gain: float = 1.0
-  rot_gain: float = 1.0
-  # Gain on the way down to a grasp or a place: near full reach the OSC settles up to ~1 cm short
-  # of its goal (and a rim grasp needs a few mm); gain 2 halves that and stays well damped
-  # (damping ratio ~0.7 with the OSC's critically damped kp 150).
-  precise_gain: float = 2.0
-  # Action-norm caps: free-space moves (times the episode's speed factor), descents, rotation.
-  max_speed: float = 1.0
-  slow_speed: float = 0.45
-  slow_zone: float = 0.05  # descents slow down this far above their end [m]
-  near_place: float = 0.02  # object this close (xy) to its place: the carry starts to sink [m]
-  descend_xy_gate: float = 0.01  # descents hold their height while this far off in xy [m]
-  held_speed: float = 0.75  # action-norm cap while an object is held (times the episode speed)
-  max_rot_speed: float = 0.6
-  # Largest change of the arm action per step (smoothness); gentler while holding, because the
-  # object's inertia pivots it in the pinch.
-  max_action_delta: float = 0.25
-  max_action_delta_held: float = 0.12
-  # A slow integral on top of `precise_gain` removes the rest of that offset; it only integrates
-  # errors below `integral_zone` (no wind-up while travelling) and stays below `integral_limit`.
-  integral_gain: float = 0.05  # per step
-  integral_limit: float = 0.008  # m
-  integral_zone: float = 0.01  # m: per-axis error below which the error is integrated
-  # Phase thresholds.
-  approach_xy_tol: float = 0.012
-  approach_z_tol: float = 0.02
-  yaw_tol: float = 0.08  # rad, of the whole orientation error
-  grasp_xy_tol: float = 0.004  # both pads must reach a bowl's wall together
-  grasp_z_tol: float = 0.006
-  place_xy_tol: float = 0.008
-  place_z_tol: float = 0.004
-  lost_distance: float = 0.03  # grasp point this far from the grip site while held: lost
-  settled_action: float = 0.12  # horizontal action norm below which a move counts as finished
-  # Box grasps (cartons, cans, bottles; not bowl rims): the descent must have all but stopped
-  # before the fingers close, and the arm is then held still (zero OSC delta) while they close.
-  # A 0.1 kg box pinched by pads (friction 2) that still slide along its faces at ~1 mm/step is
-  # whipped over by the pad friction: on LIBERO-Object's upright orange-juice carton the hand's
-  # last correction of 2-3 mm toppled it on contact in 2 of 4 episodes (states 0-3; with the hold
-  # at least 3 of 4 succeed). A bowl rim keeps the active hold (`precise_gain`): both pads must
-  # meet its 1 cm wall together.
-  box_settled_action: float = 0.04
-  # Closing: the fingers carry 1 kg of armature each (robosuite's), so pads arriving at full
-  # speed kick a 58 g bowl off its support. They close at full speed until `close_slow_margin`
-  # from the object, then with the command pulsed on one step in `close_pulse_period`.
-  close_slow_margin: float = 0.012
-  close_pulse_period: int = 3
-  grasp_steps: int = 24  # closing gives up after this many steps
-  # Phase time limits [control steps]: move on when a target is not reached (e.g. a contact).
-  approach_steps: int = 80
-  descend_steps: int = 40
-  lift_steps: int = 40
-  carry_steps: int = 90
-  lower_steps: int = 40
-  # Heights: object bottom this far above the tallest obstacle near the carry path and the place
-  # support; a placed object is let go this far above its resting height. Pressing it onto the
-  # support instead makes the pinched rim pivot and can squirt the bowl out of the fingers.
-  carry_clearance: float = 0.04
-  place_hover: float = 0.004
-  # Palm this far above an `In` region's top when releasing into it (a basket's walls).
-  container_palm_clearance: float = 0.015
-  # Obstacles within this distance of the straight carry path count for the carry height.
-  path_margin: float = 0.08
-  # Randomisation (uniform ranges; `randomize=False` uses the midpoints and no drift).
-  randomize: bool = True
-  pregrasp_height: tuple[float, float] = (0.07, 0.11)
-  grasp_dz: tuple[float, float] = (-0.003, 0.003)
-  speed: tuple[float, float] = (0.85, 1.0)
-  extra_clearance: tuple[float, float] = (0.0, 0.03)
-  place_jitter_on: float = 0.006  # radius of the place offset for `On` (LIBERO's bound: 0.03)
-  place_jitter_in: float = 0.012  # ... and for `In` (a basket region is +-0.061)
-  close_steps: tuple[int, int] = (2, 5)  # [lo, hi): steps squeezing after the pads touch
-  release_steps: tuple[int, int] = (5, 8)
-  drift_std: float = 0.04  # stationary std of the OU drift on free-space moves (action units)
-  drift_decay: float = 0.85  # OU decay per step
+# Sent to a world whose observation is not finite: arm still, gripper open (the settle action).
+SAFE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN)
 
 
 @struct.dataclass
@@ -155,106 +75,6 @@ class ExpertCarry:
   close_steps: jax.Array
   release_steps: jax.Array
   drift_scale: jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class TaskSpec:
-  """Static facts of one pick-and-place goal, taken from the env."""
-
-  obj: str  # object to move
-  relation: str  # "On" or "In"
-  target: str  # target object name, or the goal site name
-  target_is_object: bool
-  grasp: grasps.GraspSet
-  target_top: float  # collision top of the target object above its origin (On object)
-  obstacles: obstacles.ObstacleTable  # the other objects and the fixtures' parts
-  shoulder: tuple[float, float, float]  # world position of the Panda's joint 2 (fixed)
-
-
-def task_spec(env) -> TaskSpec:
-  """Reads the goal and object shapes of a `LiberoTaskEnv` (or anything with `.problem`/`.scene`).
-
-  Raises:
-    ValueError: a goal that is not one `On`/`In` of a movable object (naming the task file).
-  """
-  problem, scene = env.problem, env.scene
-  goal = problem.goal
-  if not goal or goal[0].name not in ("On", "In") or len(goal[0].args) != 2:
-    raise ValueError(f"{problem.source}: the scripted expert needs a goal (On|In <object> "
-                     f"<target>), got {[(p.name, p.args) for p in goal]}")
-  if len(goal) > 1:
-    raise ValueError(f"{problem.source}: the scripted expert handles one goal predicate, got "
-                     f"{len(goal)}")
-  relation, (obj, target) = goal[0].name, goal[0].args
-  models = scene.object_models
-  if obj not in models or not models[obj].movable:
-    raise ValueError(f"{problem.source}: goal object {obj!r} is not a movable object")
-  target_is_object = target in models
-  if relation == "In" and target_is_object:
-    raise ValueError(f"{problem.source}: In({obj}, {target}) needs a region site as target")
-  target_top = grasps.collision_extent(models[target])[1] if target_is_object else 0.0
-  m = scene.mj_model
-  d = mujoco.MjData(m)
-  mujoco.mj_kinematics(m, d)  # joint 2 sits on joint 1's axis: its position never changes
-  shoulder = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, panda.LINK_BODIES[2])]
-  return TaskSpec(
-    obj=obj, relation=relation, target=target, target_is_object=target_is_object,
-    grasp=grasps.grasp_set(models[obj]), target_top=target_top,
-    obstacles=obstacles.ObstacleTable.from_scene(scene, obj),
-    shoulder=tuple(float(x) for x in shoulder))
-
-
-# ---- small geometry helpers ----------------------------------------------------------------------
-
-
-def _quat_mul(a, b):
-  """Hamilton product of xyzw quaternions."""
-  ax, ay, az, aw = a[0], a[1], a[2], a[3]
-  bx, by, bz, bw = b[0], b[1], b[2], b[3]
-  return jnp.stack([
-    aw * bx + ax * bw + ay * bz - az * by,
-    aw * by - ax * bz + ay * bw + az * bx,
-    aw * bz + ax * by - ay * bx + az * bw,
-    aw * bw - ax * bx - ay * by - az * bz,
-  ])
-
-
-def _down_quat(yaw):
-  """xyzw quaternion of `Rz(yaw) diag(1, -1, -1)`: hand pointing down, turned by `yaw`."""
-  # diag(1, -1, -1) is a half turn about x: (1, 0, 0, 0) xyzw; Rz(yaw) first in the product.
-  rz = jnp.stack([0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2), jnp.cos(yaw / 2)])
-  return _quat_mul(rz, jnp.array([1.0, 0.0, 0.0, 0.0]))
-
-
-def _grasp_quat(yaw, axis_angle, tilt):
-  """xyzw quaternion of the hand for a grasp: `_down_quat(yaw)` tilted by `tilt` about the
-  horizontal axis perpendicular to the finger direction `axis_angle`, so the tool axis leans the
-  way the pinched wall does (`grasps.GraspSet.tilts`)."""
-  u = jnp.stack([jnp.cos(axis_angle), jnp.sin(axis_angle), 0.0 * axis_angle])
-  t = jnp.stack([-u[1], u[0], 0.0 * axis_angle])  # z x u: rotating -z about it by +tilt gives -a
-  q_tilt = jnp.concatenate([jnp.sin(tilt / 2) * t, jnp.cos(tilt / 2)[None]])
-  return _quat_mul(q_tilt, _down_quat(yaw))
-
-
-def _rotation_error(desired, current):
-  """World-frame rotation vector taking `current` to `desired` (xyzw quaternions) [3]."""
-  conj = current * jnp.array([-1.0, -1.0, -1.0, 1.0])
-  q = _quat_mul(desired, conj)
-  q = jnp.where(q[3] < 0, -q, q)  # shortest way round
-  v = q[:3]
-  s = jnp.linalg.norm(v)
-  angle = 2.0 * jnp.arctan2(s, q[3])
-  return jnp.where(s > 1e-9, v / jnp.maximum(s, 1e-9) * angle, 2.0 * v)
-
-
-def _hand_yaw(eef_quat):
-  rot = grasps.quat_xyzw_to_mat(eef_quat)
-  return jnp.arctan2(rot[1, 0], rot[0, 0])
-
-
-def _cap_norm(v, cap):
-  n = jnp.linalg.norm(v)
-  return v * jnp.minimum(1.0, cap / jnp.maximum(n, 1e-9))
 
 
 def _uniform(key, lo_hi, randomize):
@@ -326,7 +146,7 @@ class ScriptedExpert:
     obj_pos, obj_quat = self._obj(obs)
     points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
     scores = obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
-                                    _hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder))
+                                    poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder))
     zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
     return ExpertCarry(
       phase=zi, t_phase=zi, t=zi, candidate=jnp.argmax(scores).astype(jnp.int32),
@@ -343,6 +163,22 @@ class ScriptedExpert:
       release_steps=release.astype(jnp.int32),
       drift_scale=jnp.asarray(c.drift_std if r else 0.0, jnp.float32))
 
+  def _within_reach(self, target):
+    """`target` [3] (grip site) pulled onto the sphere of `config.max_reach` around the shoulder.
+
+    Measured on the flange (`grasps.FLANGE_ABOVE_SITE` above the grip site, hand pointing down).
+    An object knocked out of the workspace (LIBERO-Object alphabet soup, state 3: ejected to
+    0.97 m from the robot) otherwise drew the arm to full extension while approaching it, where
+    the OSC's task-space inertia is singular and the physics went NaN (flange 0.83 m from the
+    shoulder).
+    """
+    up = jnp.array([0.0, 0.0, grasps.FLANGE_ABOVE_SITE])
+    shoulder = jnp.asarray(self.spec.shoulder)
+    rel = target + up - shoulder
+    dist = jnp.linalg.norm(rel)
+    scale = jnp.minimum(1.0, self.config.max_reach / jnp.maximum(dist, 1e-9))
+    return shoulder + rel * scale - up
+
   def _carry_bottom(self, obs, start_xy, place_xy, place_bottom, extra):
     """Object-bottom height that clears obstacles near the straight carry path and the target."""
     obst = self._obstacles(obs)
@@ -353,7 +189,21 @@ class ScriptedExpert:
     return tallest + self.config.carry_clearance + extra
 
   def step_single(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
-    """One control step of one world: `(carry, action [7], extras)`."""
+    """One control step of one world: `(carry, action [7], extras)`.
+
+    A world whose observation is not finite (its physics blew up) gets `SAFE_ACTION` and keeps its
+    last carry: the expert never emits NaN, and a NaN never enters the carry (`extras["finite"]`
+    says which worlds were affected).
+    """
+    new_carry, action, extras = self._step(carry, obs, key)
+    floats = [x for x in jax.tree.leaves(obs) if jnp.issubdtype(x.dtype, jnp.floating)]
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats]))
+    action = jnp.where(finite, action, jnp.asarray(SAFE_ACTION, jnp.float32))
+    new_carry = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_carry, carry)
+    extras = {**extras, "finite": finite}
+    return new_carry, action, extras
+
+  def _step(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
     c, s = self.config, self.spec
     drift_key = key
 
@@ -362,7 +212,7 @@ class ScriptedExpert:
     points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
     grasp_pt = points[carry.candidate] + jnp.array([0.0, 0.0, 1.0]) * carry.grasp_dz
     grasp_yaw = grasps.hand_yaw_for_axis(axes[carry.candidate])
-    grasp_quat = _grasp_quat(grasp_yaw, axes[carry.candidate],
+    grasp_quat = poses.grasp_quat(grasp_yaw, axes[carry.candidate],
                              jnp.asarray(s.grasp.tilts)[carry.candidate])
     grasp_local_z = float(s.grasp.points[0, 2])  # same height for every candidate
     place_xy, place_z = self._place_target(obs, grasp_local_z)
@@ -375,7 +225,7 @@ class ScriptedExpert:
 
     phase, tp = carry.phase, carry.t_phase
     lost = jnp.linalg.norm(grasp_pt - eef) > c.lost_distance
-    rot_err_grasp = _rotation_error(grasp_quat, obs["eef_quat"])
+    rot_err_grasp = poses.rotation_error(grasp_quat, obs["eef_quat"])
     yaw_err = jnp.linalg.norm(rot_err_grasp)
 
     # ---- transitions (evaluated on the current observation) ----
@@ -460,7 +310,7 @@ class ScriptedExpert:
     lower_t = jnp.where(off_p, jnp.concatenate([lower_t[:2], eef[2:]]), lower_t)
     targets = jnp.stack([approach_t, descend_t, hold_pos, lift_t, carry_t, lower_t, release_t,
                          retreat_t])
-    target = targets[phase]
+    target = self._within_reach(targets[phase])
     free = (phase == APPROACH) | (phase == LIFT) | (phase == CARRY) | (phase == RETREAT)
     # Descents run at full speed until `slow_zone` above their end, then slowly.
     far_above = (eef[2] - target[2]) > c.slow_zone
@@ -480,14 +330,15 @@ class ScriptedExpert:
     a_pos = gain * (err + integral) / c.max_dpos
     # Straight lines in free space (one norm cap); on the way down to a grasp or a place the
     # horizontal correction keeps its own budget so it is not starved by the descent.
-    a_split = jnp.concatenate([_cap_norm(a_pos[:2], c.slow_speed), _cap_norm(a_pos[2:], cap)])
-    a_pos = jnp.where(precise, a_split, _cap_norm(a_pos, cap))
+    a_split = jnp.concatenate([poses.cap_norm(a_pos[:2], c.slow_speed),
+                               poses.cap_norm(a_pos[2:], cap)])
+    a_pos = jnp.where(precise, a_split, poses.cap_norm(a_pos, cap))
 
     # Wrist: the live grasp orientation until the fingers close, then the frozen one (turning
     # while the fingers open would drag the released object along).
     holding = phase >= GRASP
-    rot_err = jnp.where(holding, _rotation_error(hold_quat, obs["eef_quat"]), rot_err_grasp)
-    a_rot = _cap_norm(c.rot_gain * rot_err / c.max_drot, c.max_rot_speed)
+    rot_err = jnp.where(holding, poses.rotation_error(hold_quat, obs["eef_quat"]), rot_err_grasp)
+    a_rot = poses.cap_norm(c.rot_gain * rot_err / c.max_drot, c.max_rot_speed)
 
     # Smoothness: rate-limit the arm action, and add the OU drift on free-space moves.
     noise = jax.random.normal(drift_key, (3,))

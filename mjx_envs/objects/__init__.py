@@ -10,7 +10,16 @@ from __future__ import annotations
 
 from typing import Callable, Iterable
 
-from mjx_envs.objects import fixtures, groceries, kitchen, tabletop
+from mjx_envs.objects import (
+  blocks,
+  fixtures,
+  groceries,
+  kitchen,
+  kitchenware,
+  study,
+  tabletop,
+  white_cabinet,
+)
 from mjx_envs.objects.base import Articulation, Geom, ObjectModel, Site
 
 # BDDL type name -> builder(instance_name). `table` and `floor` are arena fixtures (made by
@@ -38,10 +47,25 @@ OBJECT_TYPES: dict[str, Callable[[str], ObjectModel]] = {
   "ketchup": groceries.ketchup,
   "bbq_sauce": groceries.bbq_sauce,
   "salad_dressing": groceries.salad_dressing,
+  # Referring suite (`mjx_envs.tasks.referring`): single-colour blocks and a wooden box fixture.
+  "red_block": blocks.red_block,
+  "blue_block": blocks.blue_block,
+  "yellow_block": blocks.yellow_block,
+  "wooden_box": blocks.wooden_box,
+  # LIBERO-10 (kitchen, living-room and study scenes).
+  "porcelain_mug": kitchenware.porcelain_mug,
+  "white_yellow_mug": kitchenware.white_yellow_mug,
+  "red_coffee_mug": kitchenware.red_coffee_mug,
+  "moka_pot": kitchenware.moka_pot,
+  "chefmate_8_frypan": kitchenware.chefmate_8_frypan,
+  "white_cabinet": white_cabinet.white_cabinet,
+  "desk_caddy": study.desk_caddy,
+  "black_book": study.black_book,
 }
 # Arena fixture type -> the arena kind that has it. LIBERO's kitchen table is the tabletop arena's
 # table (same size and height, libero.md section 2).
-ARENA_FIXTURES = {"table": "tabletop", "kitchen_table": "tabletop", "floor": "floor"}
+ARENA_FIXTURES = {"table": "tabletop", "kitchen_table": "tabletop", "floor": "floor",
+                  "living_room_table": "living_room", "study_table": "study"}
 
 
 class UnknownObjectTypeError(KeyError):

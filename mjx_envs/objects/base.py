@@ -279,8 +279,13 @@ class ObjectModel:
       child.inertia = [1e-3, 1e-3, 1e-3]
       jtype = (mujoco.mjtJoint.mjJNT_SLIDE if art.joint_type == "slide"
                else mujoco.mjtJoint.mjJNT_HINGE)
+      # Ranges are radians here; a spec compiled with `degree` on (MuJoCo's default; the arenas
+      # turn it off) would read a hinge range as degrees.
+      rng = list(art.range)
+      if art.joint_type == "hinge" and spec.compiler.degree:
+        rng = [math.degrees(r) for r in rng]
       child.add_joint(name=f"{self.name}_{art.joint}", type=jtype, axis=list(art.axis),
-                      range=list(art.range), limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                      range=rng, limited=mujoco.mjtLimited.mjLIMITED_TRUE,
                       damping=[art.damping, 0.0, 0.0])
       self._add_geoms(child, art.geoms, collision.Category.STATIC, 0.0, counter)
       self._add_sites(child, art.sites)

@@ -22,10 +22,23 @@ How a row is made (C MuJoCo, so it is fast and deterministic on one platform):
    overlapping on the table or floor.
 6. Settling: 0.6 s of physics with the robot held, then qvel := 0. The row is kept only if every
    init predicate holds, every object moved < 2 cm while settling and was at rest at the end.
+   Settling runs the scene's physics with one change: the Newton solver may take up to
+   `SETTLE_ITERATIONS` iterations instead of the env's 8 (`arena.py`). A light bowl (22 g, its
+   4 base contacts 3 cm from its centre) landing on a box or a ramekin needs more than 8 to
+   converge with elliptic cones and impratio 20; capped at 8, the unconverged contact force
+   grew the penetration step by step until C MuJoCo ejected the stack (LIBERO-Spatial "on the
+   ramekin": 19 of 30 laid-out samples flew apart, 0 with 100 iterations; pyramidal cones or
+   impratio 1 also cured it but are not the env's physics). Newton stops at its tolerance, so
+   scenes that converge within 8 iterations settle bit-identically either way (LIBERO-Goal,
+   LIBERO-Object tasks 0, 3, 5). Rows settled this way also rest under the env's
+   8-iteration physics (C MuJoCo, 0.5 s, robot held: < 1e-7 m on Spatial 3-5, Object 1-2).
+   The shipped Spatial/Object files predate this; see `tests/mjx_envs/test_init_states.py` for
+   why they are kept.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import os
@@ -50,6 +63,9 @@ OPEN_DRAWER_QPOS = -0.15
 OPEN_QPOS = {"drawer": OPEN_DRAWER_QPOS, "door": -1.6}
 CLOSED_QPOS = {"drawer": 0.005, "door": 0.0}
 MAX_TRIES = 400
+# Newton iteration caps while settling (see the module docstring); MuJoCo's defaults.
+SETTLE_ITERATIONS = 100
+SETTLE_LS_ITERATIONS = 50
 INIT_DIR = os.path.join(os.path.dirname(__file__), "init_files")
 
 
@@ -81,7 +97,10 @@ class Sampler:
 
   def __init__(self, scene: Scene, problem: ProblemSpec):
     self.scene, self.problem = scene, problem
-    self.m = scene.mj_model
+    # A private copy: the settling solver caps must not leak into the env's shared model.
+    self.m = copy.deepcopy(scene.mj_model)
+    self.m.opt.iterations = max(int(self.m.opt.iterations), SETTLE_ITERATIONS)
+    self.m.opt.ls_iterations = max(int(self.m.opt.ls_iterations), SETTLE_LS_ITERATIONS)
     self.d = mujoco.MjData(self.m)
     self._init_check = predicates.GoalChecker(scene, problem.init, problem.source)
     self._arm_adr = [self._qadr(j) for j in panda.ARM_JOINTS]

@@ -54,7 +54,9 @@ from mjx_envs.tasks.stand_ins import (  # pylint: disable=unused-import
 )
 
 # Arena fixture type -> its body (None: the floor plane is on the world body).
-ARENA_FIXTURE_BODY = {"table": arena.TABLE_BODY, "kitchen_table": arena.TABLE_BODY, "floor": None}
+ARENA_FIXTURE_BODY = {"table": arena.TABLE_BODY, "kitchen_table": arena.TABLE_BODY,
+                      "living_room_table": arena.TABLE_BODY, "study_table": arena.TABLE_BODY,
+                      "floor": None}
 # TargetZone sites: half-height and offset below the support surface (LIBERO: 0.02 above the table
 # body origin, whose top is 0.025 above it).
 ZONE_HALF_Z = 0.007
@@ -267,7 +269,8 @@ def _prune_pairs(spec, problems, models, kind) -> None:
     the cabinet, `In bowl top_region` the top drawer), or the object is a mover and the body is
     the fixture's root (its shell, the stove block).
   Everything else between an object and a non-robot body is excluded; in the tabletop arena the
-  floor plane (world body) is excluded from objects and the robot, which cannot reach it.
+  floor plane (world body) is excluded from objects and the robot, which cannot reach it (so in
+  every table arena).
   """
   movers = set().union(*(_movers(p) for p in problems))
   related = _related(problems, models)
@@ -289,9 +292,9 @@ def _prune_pairs(spec, problems, models, kind) -> None:
   names = list(obj_layers)
   for i, a in enumerate(names):
     for la, ba in obj_layers[a].items():
-      if kind == "tabletop" or la != "base":
+      if arena.has_table(kind) or la != "base":
         excludes.append((ba, "world"))  # the floor plane
-      if kind == "tabletop" and la != "base":
+      if arena.has_table(kind) and la != "base":
         excludes.append((ba, arena.TABLE_BODY))
       for b in names[i + 1:]:
         for lb, bb in obj_layers[b].items():
@@ -302,7 +305,7 @@ def _prune_pairs(spec, problems, models, kind) -> None:
           keep = la == "base" and (frozenset((a, fb)) in related or (a in movers and fb == f))
           if not keep:
             excludes.append((ba, fb))
-  if kind == "tabletop":
+  if arena.has_table(kind):
     excludes += [(b.name, "world") for b in spec.bodies if _is_robot(b.name)]
   for b1, b2 in dict.fromkeys(excludes):
     spec.add_exclude(bodyname1=b1, bodyname2=b2)

@@ -19,12 +19,13 @@ from mjx_envs.bddl import ProblemSpec
 from mjx_envs.objects import ARENA_FIXTURES, OBJECT_TYPES, UnknownObjectTypeError, make_object
 
 # LIBERO problem class -> arena kind. LIBERO's kitchen arena has the tabletop's table (1.0 x 1.2 x
-# 0.05 m, top at 0.90 m) and robot base (libero.md section 2), so it reuses the tabletop arena; the
-# living-room and study arenas (other tables, robot poses) are not built yet.
+# 0.05 m, top at 0.90 m) and robot base (libero.md section 2), so it reuses the tabletop arena.
 PROBLEM_ARENAS = {
   "LIBERO_Tabletop_Manipulation": "tabletop",
   "LIBERO_Floor_Manipulation": "floor",
   "LIBERO_Kitchen_Tabletop_Manipulation": "tabletop",
+  "LIBERO_Living_Room_Tabletop_Manipulation": "living_room",
+  "LIBERO_Study_Tabletop_Manipulation": "study",
 }
 
 

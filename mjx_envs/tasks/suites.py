@@ -39,6 +39,10 @@ def _object(item: str) -> str:
   return f"pick_up_the_{item}_and_place_it_in_the_basket"
 
 
+def _referring(scene: str, colour: str) -> str:
+  return f"{scene}_pick_the_{colour}_block_and_place_it_in_the_wooden_box"
+
+
 SUITES: dict[str, Suite] = {
   "libero_spatial": Suite("libero_spatial", tuple(_spatial(s) for s in (
     "between_the_plate_and_the_ramekin",
@@ -77,6 +81,30 @@ SUITES: dict[str, Suite] = {
     "put_the_bowl_on_the_plate",
     "put_the_wine_bottle_on_the_rack",
   ), 300),
+  # LIBERO-Long: ten two-step tasks over living-room, kitchen and study scenes (libero.md 1.4);
+  # task names keep LIBERO's `<SCENE>_` prefix. Tasks of one scene share a compiled model. The
+  # study file's table ranges are written in the world frame (LIBERO's are relative to the study
+  # table's x offset of -0.2, which `scene` / `init_states` do not apply).
+  "libero_10": Suite("libero_10", (
+    "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket",
+    "LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket",
+    "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
+    "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it",
+    "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_"
+    "the_right_plate",
+    "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy",
+    "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_"
+    "right_of_the_plate",
+    "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket",
+    "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove",
+    "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it",
+  ), 520),
+  # Colour referring (paper: "Zero-shot Spatial Referring Abilities"; `mjx_envs.tasks.referring`):
+  # SCENE1 has a red and a blue block, SCENE2 (out of distribution) adds a yellow one. Not LIBERO.
+  "referring": Suite("referring", tuple(_referring(scene, c) for scene, colours in (
+    ("REFERRING_SCENE1", ("red", "blue")),
+    ("REFERRING_SCENE2", ("red", "blue", "yellow")),
+  ) for c in colours), 220),
 }
 
 

@@ -68,4 +68,4 @@ def test_unknown_kind_is_an_error():
   with pytest.raises(ValueError, match="unknown arena kind 'kitchen'.*tabletop"):
     arena.make_arena("kitchen")
   with pytest.raises(ValueError, match="unknown arena kind"):
-    arena.robot_base_pose("living_room")
+    arena.robot_base_pose("coffee_table")

@@ -157,12 +157,14 @@ SHIPPED = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "..", "
                                         "bddl_files", "*", "*.bddl")))
 
 
-def test_all_thirty_shipped_files_parse():
-  assert len(SHIPPED) == 30
+def test_all_shipped_files_parse():
+  # 4 LIBERO suites x 10 tasks + the 5 colour-referring tasks.
+  assert len(SHIPPED) == 45
   for path in SHIPPED:
     spec = parse_bddl_file(path)
     suite = os.path.basename(os.path.dirname(path))
-    if suite == "libero_goal":  # languages and goals: tests/mjx_envs/test_goal_suite.py
+    # Languages and goals of the other suites: test_goal_suite, test_libero_10, test_referring.
+    if suite not in ("libero_spatial", "libero_object"):
       continue
     # The two language strings of libero.md section 1 differ for Spatial and Object.
     task_lang = language_from_filename(path)

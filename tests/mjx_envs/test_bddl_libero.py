@@ -115,19 +115,19 @@ def test_kitchen_problem_class_builds_on_the_tabletop_arena(shipped):
 
 
 def _living_room(shipped) -> str:
-  """A LIBERO-10-like living-room file: its arena, table, mugs and a basket lid site are missing;
-  the cabinet lost its init region."""
+  """A living-room-like file of a problem class we lack (a LIBERO fork's coffee table): its arena,
+  table, a white bowl, a yellow book and a lid site are missing; the cabinet lost its init region."""
   text = libero_layout(
-    shipped, problem_class="LIBERO_Living_Room_Tabletop_Manipulation",
+    shipped, problem_class="LIBERO_Coffee_Table_Manipulation",
     extra_regions=(("lid_region", "wooden_cabinet_1", (), ()),),
-    objects=["    porcelain_mug_1 - porcelain_mug", "    white_yellow_mug_1 - white_yellow_mug",
+    objects=["    white_bowl_1 - white_bowl", "    yellow_book_1 - yellow_book",
              "    akita_black_bowl_1 - akita_black_bowl", "    cream_cheese_1 - cream_cheese",
              "    wine_bottle_1 - wine_bottle", "    plate_1 - plate"],
     init=[f"    ({p.name} {' '.join(p.args)})" for p in shipped.init
           if p.args[0] != "wooden_cabinet_1"]
-    + ["    (On porcelain_mug_1 main_table_plate_region)",
-       "    (On white_yellow_mug_1 main_table_plate_region)"])
-  return text.replace("main_table - table", "main_table - living_room_table")
+    + ["    (On white_bowl_1 main_table_plate_region)",
+       "    (On yellow_book_1 main_table_plate_region)"])
+  return text.replace("main_table - table", "main_table - coffee_table")
 
 
 def test_every_missing_name_is_listed_in_one_error_before_anything_is_built(shipped, monkeypatch):
@@ -141,8 +141,8 @@ def test_every_missing_name_is_listed_in_one_error_before_anything_is_built(ship
     scene_lib.build_scene(spec)
   err = e.value
   assert isinstance(err, scene_lib.SceneError) and isinstance(err, UnknownObjectTypeError)
-  assert err.report.problem_class == "LIBERO_Living_Room_Tabletop_Manipulation"
-  assert err.missing == ["living_room_table", "porcelain_mug", "white_yellow_mug"]
+  assert err.report.problem_class == "LIBERO_Coffee_Table_Manipulation"
+  assert err.missing == ["coffee_table", "white_bowl", "yellow_book"]
   assert err.report.sites == ("wooden_cabinet_1_lid_region",)
   assert err.report.unplaced == ("wooden_cabinet_1",)
   msg = str(err)
@@ -165,9 +165,8 @@ def test_check_command_reports_each_file(tmp_path, shipped, capsys):
   rows = {line.split()[0]: line.split(None, 3)[1:] for line in out[1:4]}
   assert rows[good.name] == ["yes", "yes", "-"]
   assert rows[missing.name][:2] == ["yes", "no"]
-  assert rows[missing.name][2] == ("LIBERO_Living_Room_Tabletop_Manipulation, living_room_table, "
-                                   "porcelain_mug, white_yellow_mug, wooden_cabinet_1_lid_region, "
-                                   "wooden_cabinet_1")
+  assert rows[missing.name][2] == ("LIBERO_Coffee_Table_Manipulation, coffee_table, white_bowl, "
+                                   "yellow_book, wooden_cabinet_1_lid_region, wooden_cabinet_1")
   assert rows[broken.name] == ["no", "no", "-"]
   text = "\n".join(out)
   assert "1/3 built" in text and "expected a section" in text

@@ -159,6 +159,39 @@ def test_stateful_policy_is_initialised_after_the_settle_steps():
   assert bool(out.success[0]) and int(out.steps[0]) == 4
 
 
+class WeightedPush:
+  """A policy with weights: pushes by `params["w"].sum()`; `bind` swaps the weights."""
+
+  def __init__(self, params):
+    self.params = params
+
+  def bind(self, params):
+    return WeightedPush(params)
+
+  def init(self, obs, key):
+    return ()
+
+  def __call__(self, carry, obs, key):
+    return carry, jnp.zeros((obs["x"].shape[0], 7)).at[:, 0].set(self.params["w"].sum())
+
+
+def test_policy_weights_are_a_program_argument_not_constants():
+  env = WindowEnv([(0.0, 3.0)])
+  big = {"w": jnp.full((4096,), 1.0 / 4096)}  # 16 KB of weights that sum to a +1 push
+  r = rollout.make_rollout(env, WeightedPush(big), max_steps=12)
+  out = r(jnp.asarray(env.init_states), jnp.arange(1), jax.random.PRNGKey(0))
+  assert bool(out.success[0]) and int(out.steps[0]) == 3
+  state = r.reset(jnp.asarray(env.init_states, jnp.float32), jnp.arange(1), jax.random.PRNGKey(0))
+  hlo = r._run.lower(state, jax.random.PRNGKey(1), big).as_text()  # pylint: disable=protected-access
+  # Closed-over weights would show up as `stablehlo.constant dense<...> : tensor<4096xf32>`.
+  assert "tensor<4096xf32>" in hlo and not any(
+    "constant" in line and "tensor<4096xf32>" in line for line in hlo.splitlines())
+  # Other weights need no recompile and change the behaviour (+0.5 per step: 6 steps).
+  r._params = {"w": jnp.full((4096,), 0.5 / 4096)}  # pylint: disable=protected-access
+  out = r(jnp.asarray(env.init_states), jnp.arange(1), jax.random.PRNGKey(0))
+  assert int(out.steps[0]) == 6 and r._run._cache_size() == 1  # pylint: disable=protected-access
+
+
 def test_records_hold_the_pre_step_state_and_the_action():
   env = WindowEnv([(0.0, 3.0), (0.0, 100.0)])
   record = lambda state, action: {"x": state.data["x"], "a": action[:, 0]}  # noqa: E731
@@ -281,3 +314,10 @@ def test_cpu_xla_flag_is_added_only_where_jax_knows_it(monkeypatch):
   monkeypatch.setattr(jax, "__version__", "0.10.2")
   monkeypatch.setenv("JAX_PLATFORMS", "cuda")
   assert not evaluation.configure_cpu_xla_flags() and evaluation.os.environ["XLA_FLAGS"] == ""
+
+
+def test_policy_panel_frames_spread_the_keyframes_over_the_video():
+  panel = np.stack([np.full((4, 4, 3), k, np.uint8) for k in range(3)])  # keyframe k is all k
+  out = evaluation._panel_frames(panel, num_frames=7, size=8)  # pylint: disable=protected-access
+  assert out.shape == (7, 8, 8, 3)
+  np.testing.assert_array_equal(out[:, 0, 0, 0], [0, 0, 0, 1, 1, 2, 2])  # t * K // T

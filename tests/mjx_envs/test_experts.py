@@ -107,13 +107,37 @@ def test_jitted_batched_step_matches_single_world_step(spatial_run):
 
 
 @pytest.mark.slow
+def test_non_finite_observation_gives_the_safe_action(spatial_run):
+  """A world whose physics blew up (NaN state) gets the settle action and keeps its carry; the
+  other worlds of the batch are unaffected (same jitted program as above: no extra compile)."""
+  _, expert, _, result = spatial_run
+  obs = jax.tree.map(lambda x: x[:3], result.final_state.obs)
+  key = jax.random.PRNGKey(3)
+  carry = jax.jit(expert.init)(obs, key)
+  _, clean_action, _ = jax.jit(expert.step)(carry, obs, key)
+  name = f"privileged/{expert.spec.obj}_pos"
+  bad = {**obs, name: obs[name].at[1, 2].set(jnp.nan)}
+  carry2, action, extras = jax.jit(expert.step)(carry, bad, key)
+  action = np.asarray(action)
+  assert np.isfinite(action).all()
+  np.testing.assert_array_equal(action[1], np.asarray(experts.SAFE_ACTION, np.float32))
+  np.testing.assert_array_equal(np.asarray(extras["finite"]), [True, False, True])
+  # The NaN world's carry is the one it had (its step counter did not advance, nothing is NaN).
+  assert int(carry2.t[1]) == int(carry.t[1])
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(carry2))
+  # Worlds 0 and 2 step exactly as without the NaN (per-world vmap; same float32 program).
+  np.testing.assert_array_equal(action[[0, 2]], np.asarray(clean_action)[[0, 2]])
+
+
+@pytest.mark.slow
 def test_object_expert_succeeds():
   """One Object task (its own model: one more compile) x four initial states; one failure in four
   tolerated, as above.
 
-  The orange-juice expert is below the sweep's target (33/50 on the CPU, 2026-12-12: 3 NaN,
-  4 never lifted, 9 off target), so this only checks that it solves the task, not its rate; the
-  outcome of a world depends on the batch it runs in (MJX float32 contact numerics).
+  The orange-juice expert is below the sweep's target (33/50 on the CPU, 2026-12-12, on the
+  states before their regeneration with converged settling: 3 NaN, 4 never lifted, 9 off target),
+  so this only checks that it solves the task, not its rate; the outcome of a world depends on the
+  batch it runs in (MJX float32 contact numerics).
   """
   task = SUITES[OBJECT].tasks[OBJECT_TASK]
   env = mjx_envs.load(f"{OBJECT}/{task}", render_cameras=())

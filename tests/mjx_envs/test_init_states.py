@@ -42,9 +42,12 @@ def test_shipped_states_are_valid(suite, task):
     assert deepest > -1e-3, (i, deepest)
 
 
-@pytest.mark.parametrize("suite, task", [ALL[4], ALL[13]])
+@pytest.mark.parametrize("suite, task", [ALL[4], ALL[5], ALL[11], ALL[13]])
 def test_states_start_at_rest(suite, task):
-  """0.5 s of physics (robot held, as a controller would hold it) moves no object by 1 mm."""
+  """0.5 s of the env's physics (robot held, as a controller would hold it) moves no object by
+  1 mm. Tasks: the bowl in the open drawer, the bowls stacked on the ramekin and the cookie box,
+  the milk carton standing next to the cream cheese (the cases that were ejected while settling
+  with the env's 8-iteration cap), and one more Object scene."""
   scene, states = _load(suite, task)
   m = scene.mj_model
   d = mujoco.MjData(m)
@@ -61,25 +64,59 @@ def test_states_start_at_rest(suite, task):
     assert np.abs(end - start).max() < 1e-3
 
 
-# Known open defect: the shipped LIBERO-Spatial states were generated before the finger pads became
-# capsules and the bowl got its box grip layer; the Spatial scene's settling now differs (by 1.3e-5
-# in most tasks, and by ~0.1 in two tasks where C MuJoCo's settling goes unstable for some
-# samples), so regenerating does not reproduce them. They stay shipped because they are still valid
-# (test_shipped_states_are_valid) and are the states the expert sweep was measured on; strict xfail
-# makes this test fail loudly once the generator and the files agree again.
-_SPATIAL_STALE = pytest.mark.xfail(
-  strict=True, reason="Spatial states predate the capsule finger pads; regenerate after fixing "
-  "the unstable settling")
+# Known open item: the generator now settles with a converged solver (`init_states`, stacks and tall
+# cartons were ejected with the env's 8-iteration cap), so it no longer reproduces the shipped
+# LIBERO-Spatial states (which also predate the capsule finger pads: 1.3e-5 everywhere) nor 7 of the
+# 10 LIBERO-Object files (other rejections, so other rows; tasks 0, 3, 5 are reproduced). The
+# shipped files are kept: on the regenerated states the scripted expert did worse on every sample
+# measured (CPU, 2026-12-12:
+# Spatial tasks 4 and 5 14/16 each vs 16/16 on the shipped states, the expert test's 8 Spatial
+# worlds 6/8 vs 8/8, Object task 9 states 0-3 1/4). Strict xfail: this fails loudly once the files
+# are regenerated (`python -m mjx_envs.tasks.make_init_states --suite ...`) after a 50-state
+# expert sweep has shown the regenerated states are as good.
+_STALE = pytest.mark.xfail(strict=True, reason="shipped states kept until a 50-state expert sweep "
+                           "validates the regenerated ones")
+SPATIAL = [(s, t) for s, t in ALL if s == "libero_spatial"]
+# Default: the two Spatial tasks whose settling used to eject stacks (the bowl in the open top
+# drawer / on the ramekin), one reproduced and one stale Object task, one Goal task; the other
+# eight Spatial tasks are slow-marked (~10 s each on the shared CPU).
+_REGEN = ([pytest.param(*ALL[4], marks=_STALE), pytest.param(*ALL[5], marks=_STALE), ALL[10],
+           pytest.param(*ALL[17], marks=_STALE), ALL[-1]]
+          + [pytest.param(*st, marks=[pytest.mark.slow, _STALE]) for st in SPATIAL
+             if st not in ALL[4:6]])
 
 
-@pytest.mark.parametrize("suite, task", [pytest.param(*ALL[4], marks=_SPATIAL_STALE), ALL[17],
-                                         ALL[-1]])
+@pytest.mark.parametrize("suite, task", _REGEN)
 def test_regeneration_reproduces_the_shipped_file(suite, task):
   """Same (suite, task) seed -> the same 50 states. Tolerance 1e-9: C MuJoCo on one platform is
   bitwise deterministic; the slack only absorbs a different BLAS/CPU path elsewhere."""
   scene, shipped = _load(suite, task)
   again = init_states.generate(scene, suites.problem(suite, task), suite, task)
   np.testing.assert_allclose(again, shipped, rtol=0, atol=1e-9)
+
+
+def test_settling_keeps_stacks_and_leaves_the_env_model_alone():
+  """The bowls stacked on the ramekin and the cookie box settle without being ejected.
+
+  With the env's 8-iteration Newton cap, 19 of the first 30 laid-out samples of this task flew
+  apart while settling (the bowl sinking into the box until the contact blew up); with the
+  settling cap of `init_states.SETTLE_ITERATIONS` none did. One rejection in ten is tolerated so
+  that a rare legitimate one (a bowl sliding off its support) does not fail the test.
+  """
+  suite, task = ALL[5]
+  scene = suites.scene(suite, task)
+  sampler = init_states.Sampler(scene, suites.problem(suite, task))
+  assert scene.mj_model.opt.iterations == 8  # the env's physics, untouched by the sampler
+  assert sampler.m.opt.iterations == init_states.SETTLE_ITERATIONS
+  rng = np.random.default_rng(init_states.task_seed(suite, task))
+  settled = rejected = 0
+  while settled < 10:
+    if sampler._sample_once(rng):  # pylint: disable=protected-access
+      if sampler._settle():  # pylint: disable=protected-access
+        settled += 1
+      else:
+        rejected += 1
+  assert rejected <= 1, rejected
 
 
 def test_sampling_spreads_like_libero():

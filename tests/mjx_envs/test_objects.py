@@ -105,10 +105,10 @@ def test_cabinet_drawers_slide_with_libero_limits():
 
 def test_unknown_types_are_all_listed():
   with pytest.raises(UnknownObjectTypeError) as e:
-    require_types(["plate", "moka_pot", "akita_black_bowl", "porcelain_mug"], "scene.bddl")
+    require_types(["plate", "wooden_tray", "akita_black_bowl", "white_bowl"], "scene.bddl")
   msg = str(e.value)
-  assert e.value.missing == ["moka_pot", "porcelain_mug"]
-  assert "moka_pot" in msg and "porcelain_mug" in msg and msg.startswith("scene.bddl")
+  assert e.value.missing == ["white_bowl", "wooden_tray"]
+  assert "wooden_tray" in msg and "white_bowl" in msg and msg.startswith("scene.bddl")
   assert "plate" in msg  # the known types are listed too
   with pytest.raises(UnknownObjectTypeError, match="nope"):
     make_object("nope", "nope_1")

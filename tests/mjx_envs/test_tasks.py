@@ -39,8 +39,8 @@ def test_unknown_names_are_errors_naming_them():
     mjx_envs.load("libero_spatial/pick_up_the_red_bowl")
   with pytest.raises(KeyError, match="no_such_task"):
     LiberoTaskEnv(SPATIAL, "no_such_task")
-  with pytest.raises(KeyError, match="libero_10"):
-    suites.get_suite("libero_10")
+  with pytest.raises(KeyError, match="libero_90"):
+    suites.get_suite("libero_90")
 
 
 def test_bad_task_files_name_the_problem(tmp_path):
@@ -51,10 +51,10 @@ def test_bad_task_files_name_the_problem(tmp_path):
     parse_bddl_file(broken)
   assert str(e.value).startswith(f"{broken}:")
   # Parses, but names object types nobody built: all of them are listed at once.
-  odd = parse_bddl(text.replace("- milk", "- yogurt").replace("- butter", "- moka_pot"), "odd.bddl")
+  odd = parse_bddl(text.replace("- milk", "- yogurt").replace("- butter", "- wooden_tray"), "odd.bddl")
   with pytest.raises(UnknownObjectTypeError) as e:
     build_scene(odd)
-  assert e.value.missing == ["moka_pot", "yogurt"] and str(e.value).startswith("odd.bddl")
+  assert e.value.missing == ["wooden_tray", "yogurt"] and str(e.value).startswith("odd.bddl")
   with pytest.raises(SceneError, match="problem class 'LIBERO_Kitchen"):
     build_scene(parse_bddl(text.replace("LIBERO_Floor_Manipulation",
                                         "LIBERO_Kitchen_Manipulation")))

@@ -99,7 +99,11 @@ def test_global_batch_is_sharded_over_eight_devices():
         assert shard.data.shape[0] == 1
         np.testing.assert_array_equal(np.asarray(shard.data), host[k][shard.index])
       np.testing.assert_array_equal(np.asarray(arr), host[k])
-    # One read per row of the global batch (rows shared by entries are fetched once).
-    src.reads.clear()
+  # One read per row of the global batch (rows shared by entries are fetched once). No prefetch
+  # here: a background thread reading ahead would add its own reads to the count.
+  src = Counting(20)
+  with loader_lib.EpochLoader(src, 8, seed=0, mesh=mesh, prefetch=0,
+                              batch_logical={"x": (shd.BATCH,), "y": (shd.BATCH,)}) as ld:
+    src.reads.clear()  # the constructor read example 0 for the shapes
     ld.global_batch(5)
     assert sorted(src.reads) == sorted(ld.indices(5).tolist())

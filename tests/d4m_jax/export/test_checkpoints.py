@@ -56,6 +56,20 @@ def test_read_weights_takes_ema_by_default_and_params_on_request(run_dir):
   assert info["weights"] == "params" and _equal(raw, state.params)
 
 
+def test_read_weights_reads_the_student_of_a_distillation_run(run_dir, tmp_path):
+  _, state = run_dir
+  # A distillation state stores the generator as g_params / g_ema and its DiT config under
+  # config.teacher.model; the discriminator heads (d_params) are not a DiT and are never read.
+  distill = {"step": np.int32(3), "g_params": state.params, "g_ema": state.ema,
+             "d_params": {"w": np.ones(3, np.float32)}}
+  with ckpt_lib.CheckpointManager(tmp_path / "distill" / "ckpt", async_save=False) as mngr:
+    mngr.save(3, distill, config={"teacher": PRESET_CONFIG})
+  g_ema, cfg, info = checkpoints.read_weights(tmp_path / "distill", FAMILY)
+  assert info["weights"] == "g_ema" and cfg == _cfg() and _equal(g_ema, state.ema)
+  g, _, _ = checkpoints.read_weights(tmp_path / "distill", FAMILY, weights="g_params")
+  assert _equal(g, state.params)
+
+
 def test_read_weights_errors_name_the_problem(run_dir, tmp_path):
   workdir, state = run_dir
   with pytest.raises(FileNotFoundError, match="no checkpoint for step 3 .* available: \\[7\\]"):

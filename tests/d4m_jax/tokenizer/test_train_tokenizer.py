@@ -28,6 +28,7 @@ def test_train_tokenizer_on_episode_file(tmp_path, write_episodes):
   with config.unlocked():
     config.data.path = str(tmp_path / "data")
     config.data.holdout_demos = 1
+    config.data.train_crop = 8  # training crops; the latent statistics need whole frames
   workdir = str(tmp_path / "run")
   lines = []
   report = train_tokenizer.run(config, workdir, log_fn=lines.append)
@@ -46,7 +47,11 @@ def test_train_tokenizer_on_episode_file(tmp_path, write_episodes):
   # The saved tokenizer reproduces the reported reconstruction quality from its own files.
   graphdef, params, cfg = saved.load_tokenizer(workdir)
   with open(os.path.join(workdir, "latent_stats.json")) as f:
-    assert list(cfg.latent_mean) == pytest.approx(json.load(f)["latent_mean"])
+    stats = json.load(f)
+  assert list(cfg.latent_mean) == pytest.approx(stats["latent_mean"])
+  # Measured on whole 16 x 16 frames (1 batch of 4 clips x [2, 2, 2] latents), not on the
+  # 8 x 8 crops the model trained on ([2, 1, 1] latents, all border): regression test.
+  assert stats["num_positions"] == config.eval.stats_batches * config.data.batch_size * 2 * 2 * 2
   again, _ = train_tokenizer.reconstruction_report(
     graphdef, params, cfg, train_tokenizer.build_datasets(config)[1]["video"], config.eval.window)
   assert again["psnr"] == pytest.approx(report["psnr"], abs=1e-3)

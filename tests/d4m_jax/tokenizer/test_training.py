@@ -67,3 +67,20 @@ def test_episode_clips_read_collect_layout(tmp_path, write_episodes):
     video_data.EpisodeVideoClips(path, batch_size=1, frames=13)
   with pytest.raises(ValueError, match="missing dataset /data/demo_0/obs/wrist"):
     video_data.EpisodeVideoClips(path, batch_size=1, frames=5, image_key="wrist")
+
+
+def test_uncropped_batches_are_the_whole_frames_of_the_crops(tmp_path, write_episodes):
+  # batch(step, crop=False) must give the clips the crops were cut from: train_tokenizer
+  # measures the latent statistics on them (whole frames are what gets encoded later).
+  write_episodes(tmp_path / "pick_demo.hdf5", size=16)
+  sources = [
+    video_data.EpisodeVideoClips(tmp_path, batch_size=3, frames=5, crop=8),
+    video_data.SyntheticVideos(batch_size=3, frames=5, height=16, width=16, crop=8),
+  ]
+  for ds in sources:
+    crops, full = ds.batch(2)["video"], ds.batch(2, crop=False)["video"]
+    assert crops.shape == (3, 5, 8, 8, 3) and full.shape == (3, 5, 16, 16, 3)
+    for c, f in zip(crops, full):
+      windows = [f[:, y : y + 8, x : x + 8] for y in range(9) for x in range(9)]
+      assert any(np.array_equal(c, w) for w in windows)
+  sources[0].close()
