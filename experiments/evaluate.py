@@ -152,10 +152,14 @@ def run(args: argparse.Namespace) -> dict:
       batch_size=args.batch_size or None, video_worlds=args.num_videos if args.videos else 0,
       video_size=args.video_size))
   print(evaluation.format_table(results))
+  wall = time.perf_counter() - start
+  n = sum(r.num_trials for r in results)
+  print(f"wall time {wall:.1f}s for {n} episodes on {dev.device_kind} ({dev.platform})",
+        flush=True)
   out = evaluation.results_to_json(
     results, num_noop=args.num_noop, policy=args.policy, trials=args.trials, seed=args.seed,
     device=f"{dev.device_kind} ({dev.platform})", jax_version=jax.__version__,
-    cameras=list(overrides["render_cameras"]), wall_time_s=round(time.perf_counter() - start, 2),
+    cameras=list(overrides["render_cameras"]), wall_time_s=round(wall, 2),
     **({"checkpoint": os.path.abspath(args.checkpoint)} if args.checkpoint else {}))
   if args.json:
     evaluation.write_json(args.json, out)
