@@ -21,13 +21,18 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from d4m_jax import text as text_lib
+from d4m_jax import video_files
 from d4m_jax.act import config as act_config
+from d4m_jax.act import dataset as act_data
 from d4m_jax.act import imagination
 from d4m_jax.act import model as act_model
 from d4m_jax.act import normalization
 from d4m_jax.act import policy as act_policy
+from d4m_jax.data import episodes as episodes_lib
+from d4m_jax.data import frames as frames_lib
 from d4m_jax.export import checkpoints
 
 CARD = "act_model.json"
@@ -36,8 +41,6 @@ CARD_FORMAT = "d4m_jax.act.model_card/1"
 
 def write_card(workdir: str, card: dict) -> str:
   """Writes ``workdir/act_model.json`` atomically; returns its path."""
-  from d4m_jax import video_files  # pylint: disable=import-outside-toplevel
-
   path = os.path.join(workdir, CARD)
   video_files.write_json(path, dict(card, format=CARD_FORMAT))
   return path
@@ -96,6 +99,13 @@ def load_imaginer(card: dict, cfg: act_config.ActConfig, *, sampler: str | None 
     raise ValueError(f"the action model was trained with imagination source "
                      f"{spec.get('source')!r}, which has no world model to imagine with at "
                      "evaluation time")
+  return imaginer_from_spec(wm, cfg, sampler=sampler, num_steps=num_steps)
+
+
+def imaginer_from_spec(wm: dict, cfg: act_config.ActConfig, *, sampler: str | None = None,
+                       num_steps: int | None = None) -> imagination.Imaginer:
+  """The ``Imaginer`` of a world-model spec (``train_action.world_model_spec``, as the card
+  stores it) making ``cfg``'s keyframes; ``sampler`` / ``num_steps`` override the spec's."""
   icfg = imagination.ImaginerConfig.for_act(
     cfg, num_frames=int(wm["num_frames"]), resolution=tuple(wm["resolution"]),
     sampler=sampler or wm["sampler"], num_steps=int(num_steps or wm["num_steps"]))
@@ -123,11 +133,6 @@ def oracle_table(demos_dir: str, task: str, cfg: act_config.ActConfig) -> dict:
   Raises:
     FileNotFoundError: no demo file of ``task`` in ``demos_dir``.
   """
-  import numpy as np  # pylint: disable=import-outside-toplevel
-
-  from d4m_jax.act import dataset as act_data  # pylint: disable=import-outside-toplevel
-  from d4m_jax.data import episodes as episodes_lib  # pylint: disable=import-outside-toplevel
-
   path = os.path.join(demos_dir, f"{task}_demo.hdf5")
   if not os.path.isfile(path):
     raise FileNotFoundError(f"oracle imagination: no demos of {task!r} ({path}); collect them "
@@ -135,7 +140,7 @@ def oracle_table(demos_dir: str, task: str, cfg: act_config.ActConfig) -> dict:
   with episodes_lib.open_episodes(path) as eps:
     camera = act_data.camera_key(cfg.imagined_camera)
     oracle = act_data.OracleKeyframes(eps, cfg)
-    first = [act_data.resize_frames(eps.frames(i, camera, [0]), cfg.image_size)[0]
+    first = [frames_lib.resize_area(eps.frames(i, camera, [0]), (cfg.image_size,) * 2)[0]
              for i in range(len(eps))]
     videos = [np.asarray(oracle.imagined(i)) for i in range(len(eps))]
   return {"first": np.stack(first), "videos": np.stack(videos)}

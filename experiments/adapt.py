@@ -8,7 +8,6 @@ directory under ``runs/adapt/`` is created; with one, training resumes from its 
 
 from __future__ import annotations
 
-import datetime
 import os
 
 from absl import app, flags, logging
@@ -127,10 +126,7 @@ def define_flags() -> None:
 def main(argv):
   del argv
   runtime.setup()
-  workdir = flags.FLAGS.workdir or os.path.join(
-    "runs", "adapt", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-  )
-  print(f"workdir {os.path.abspath(workdir)}", flush=True)
+  workdir = runtime.run_workdir(flags.FLAGS.workdir, "adapt")
   metrics = run(flags.FLAGS.config, workdir, log_fn=lambda s: print(s, flush=True))
   print(f"done: {metrics}", flush=True)
 

@@ -385,8 +385,8 @@ def main(argv):
   del argv
   runtime.setup()
   f = flags.FLAGS
-  print(f"workdir {os.path.abspath(f.workdir)}", flush=True)
-  report = run(f.config, f.workdir, log_fn=lambda s: print(s, flush=True), json_path=f.json)
+  report = run(f.config, runtime.run_workdir(f.workdir, "distill"),
+               log_fn=lambda s: print(s, flush=True), json_path=f.json)
   print(json.dumps(report["stage_seconds"]), flush=True)
 
 

@@ -32,6 +32,7 @@ from absl import app, flags
 from d4m_jax import text as text_lib
 from d4m_jax import video_files
 from d4m_jax.data import episodes as episodes_lib
+from d4m_jax.data import frames as frames_lib
 from d4m_jax.data import keyframes
 from d4m_jax.data import latent_shards
 from d4m_jax.tokenizer import config as tok_config
@@ -39,15 +40,6 @@ from d4m_jax.tokenizer import saved, upstream_names, vae
 from experiments import runtime
 
 _SHARD = "shard-{:05d}.npz"
-
-
-def _resize(video: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-  if size is None or tuple(video.shape[1:3]) == tuple(size):
-    return video
-  import cv2  # pylint: disable=import-outside-toplevel
-
-  h, w = size
-  return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in video])
 
 
 def _check_settings(cfg, num_keyframes: int, size, frame_shape) -> tuple[int, int]:
@@ -168,7 +160,7 @@ def run(
   for i in tqdm.trange(len(ds), desc="pretokenize", disable=not progress):
     info = ds.infos[i]
     steps = keyframes.keyframe_indices(info.num_steps, num_keyframes, endpoint)
-    video = _resize(ds.frames(i, camera, steps), hw)
+    video = frames_lib.resize_area(ds.frames(i, camera, steps), hw)
     pending.append((video, {"task": info.task, "language": info.language, "file": info.file,
                             "demo": info.demo, "steps": steps, "num_steps": info.num_steps}))
     if len(pending) == batch_size:

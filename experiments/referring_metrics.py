@@ -23,7 +23,6 @@ Prints a table per scene (in / out of distribution) and writes every video's sco
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -167,8 +166,7 @@ def run(args) -> dict:
   unknown = [m for m in models if m not in MODELS]
   if unknown:
     raise ValueError(f"unknown models {unknown}; known: {MODELS}")
-  cfg = _wm_config(args.world_model)
-  wm = train_action.world_model_spec(cfg)
+  wm = train_action.world_model_spec(args.world_model)
   if wm is None and any(m != "expert" for m in models):
     raise FileNotFoundError(f"--world_model {args.world_model}: no distilled world model there")
   size = wm["resolution"][0] if wm else 64
@@ -198,9 +196,10 @@ def run(args) -> dict:
     for name, imaginer in imaginers.items():
       videos[name] = np.asarray(imaginer(first, text, jax.random.fold_in(key, 2000 + i)))
     scene = "3 blocks (OOD)" if spec["out_of_distribution"] else "2 blocks"
+    # One colour model per initial state, fitted on its real first frame, scores every model.
+    colour_models = [ref.ColourModel.fit(first[b], labels[b], classes) for b in range(len(rows))]
     for model, vids in videos.items():
-      for b in range(len(rows)):
-        colour_model = ref.ColourModel.fit(first[b], labels[b], classes)
+      for b, colour_model in enumerate(colour_models):
         # The real first frame replaces the model's frame 0 (its reconstruction of it).
         video = np.concatenate([first[b:b + 1], vids[b, 1:]])
         s = ref.score_video(video, colour_model, distractors)
@@ -223,15 +222,6 @@ def run(args) -> dict:
   if args.json:
     video_files.write_json(args.json, report)
   return report
-
-
-def _wm_config(directory: str):
-  """A train_action config naming ``directory`` as the world model (reads its spec)."""
-  from experiments.configs import train_action as cfgs  # pylint: disable=import-outside-toplevel
-
-  c = cfgs.get_config("cpu")
-  c.world_model.dir = directory
-  return c
 
 
 def main(argv=None) -> int:

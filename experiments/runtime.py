@@ -1,5 +1,8 @@
 """Process set-up shared by the experiment entry points."""
 
+import datetime
+import os
+
 import jax
 from absl import logging
 
@@ -19,3 +22,14 @@ def setup() -> distributed.ProcessLayout:
   # orbax logs every file operation at INFO; progress lines go to stdout instead.
   logging.set_verbosity(logging.WARNING)
   return layout
+
+
+def run_workdir(flag_value: str | None, name: str) -> str:
+  """The run directory: ``--workdir`` if given, else a fresh ``runs/<name>/<timestamp>``.
+
+  Printed (absolute) so a run's output can be found from its log.
+  """
+  workdir = flag_value or os.path.join(
+    "runs", name, datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+  print(f"workdir {os.path.abspath(workdir)}", flush=True)
+  return workdir

@@ -57,16 +57,17 @@ def define_flags() -> None:
 # --- World model -------------------------------------------------------------------------------
 
 
-def world_model_spec(config) -> dict | None:
-  """What the card records about the world model of ``config.world_model.dir``, or None.
+def world_model_spec(dir: str, weights: str = "g_ema", sampler: str = "student",  # noqa: A002
+                     num_steps: int = 4) -> dict | None:
+  """What the card records about the world model in ``dir`` (``config.world_model``'s fields), or
+  None when ``dir`` holds no distilled model.
 
   Reads the distillation checkpoint's stored experiment config for the frames the world model
   makes (keyframes, resolution) and its text encoder.
   """
-  wm = config.world_model
-  if not wm.dir:
+  if not dir:
     return None
-  root = os.path.abspath(wm.dir)
+  root = os.path.abspath(dir)
   ckpt_dir = os.path.join(root, "distill", "ckpt")
   tok_dir = os.path.join(root, "tokenizer")
   if not (os.path.isdir(ckpt_dir) and os.path.isdir(tok_dir)):
@@ -82,7 +83,7 @@ def world_model_spec(config) -> dict | None:
                      "experiments.distill workdir?") from None
   return {
     "dir": root, "tokenizer_dir": tok_dir, "dit_dir": os.path.join(root, "distill"),
-    "weights": wm.weights, "sampler": wm.sampler, "num_steps": int(wm.num_steps),
+    "weights": weights, "sampler": sampler, "num_steps": int(num_steps),
     "num_frames": int(p["num_keyframes"]), "resolution": [int(tok["height"]), int(tok["width"])],
     "text": {"kind": "hash", "length": int(p["text_length"]), "dim": int(p["text_dim"])},
     "demos": os.path.join(root, "collect", dcfg.get("collect", {}).get("suite", "")),
@@ -121,11 +122,7 @@ def stage_data(config, workdir: str, wm: dict | None, log) -> str:
 def stage_imagination(config, workdir: str, cfg, episodes, wm: dict, log):
   """The imagined keyframes of every demo, generated once (resumable) in ``workdir/imagination``."""
   out = os.path.join(workdir, "imagination")
-  icfg = imagination.ImaginerConfig.for_act(
-    cfg, num_frames=wm["num_frames"], resolution=tuple(wm["resolution"]), sampler=wm["sampler"],
-    num_steps=wm["num_steps"])
-  imaginer = imagination.Imaginer.from_dirs(wm["tokenizer_dir"], wm["dit_dir"], icfg,
-                                            weights=wm["weights"] or None)
+  imaginer = act_policy.imaginer_from_spec(wm, cfg)
   encoder = act_policy.make_text_encoder(wm["text"])
   languages = sorted({i.language for i in episodes.infos})
   text = dict(zip(languages, np.asarray(encoder.encode(languages))))
@@ -140,7 +137,7 @@ def stage_imagination(config, workdir: str, cfg, episodes, wm: dict, log):
 
 def build(config, workdir: str, log):
   """Model config, data and everything ``trainer.train`` needs, plus the model card."""
-  wm = world_model_spec(config)
+  wm = world_model_spec(**config.world_model)
   source = resolve_source(config, wm)
   if source == "none":
     # In the config itself: it is stored with every checkpoint, and exporting the run rebuilds
@@ -267,8 +264,8 @@ def main(argv):
   del argv
   runtime.setup()
   f = flags.FLAGS
-  print(f"workdir {os.path.abspath(f.workdir)}", flush=True)
-  report = run(f.config, f.workdir, log_fn=lambda s: print(s, flush=True), json_path=f.json)
+  report = run(f.config, runtime.run_workdir(f.workdir, "act"),
+               log_fn=lambda s: print(s, flush=True), json_path=f.json)
   print(json.dumps({k: report[k] for k in ("train_seconds", "eval_seconds", "eval")}),
         flush=True)
 

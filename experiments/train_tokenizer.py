@@ -27,7 +27,6 @@ From Python (e.g. a job that needs a tokenizer in its own workdir)::
 
 from __future__ import annotations
 
-import datetime
 import functools
 import json
 import os
@@ -275,10 +274,7 @@ def run(config, workdir: str, log_fn=None) -> dict:
 def main(argv):
   del argv
   runtime.setup()
-  workdir = flags.FLAGS.workdir or os.path.join(
-    "runs", "tokenizer", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-  )
-  print(f"workdir {os.path.abspath(workdir)}", flush=True)
+  workdir = runtime.run_workdir(flags.FLAGS.workdir, "tokenizer")
   report = run(flags.FLAGS.config, workdir, log_fn=lambda s: print(s, flush=True))
   print(f"done: psnr {report['psnr']:.3f} ssim {report.get('ssim', float('nan')):.4f}", flush=True)
 

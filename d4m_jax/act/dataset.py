@@ -29,6 +29,7 @@ from d4m_jax.act import history
 from d4m_jax.act import normalization
 from d4m_jax.act.config import PROPRIO_KEYS, ActConfig
 from d4m_jax.data import episodes as episodes_lib
+from d4m_jax.data import frames as frames_lib
 from d4m_jax.data import keyframes
 
 TextSource = Mapping[str, np.ndarray]  # or a ``d4m_jax.text.TextEncoder``
@@ -78,15 +79,6 @@ class EpisodeLRU:
 def camera_key(camera: str) -> str:
   """The ``obs/`` dataset name of a camera (``agentview`` -> ``agentview_rgb``)."""
   return camera if camera.endswith("_rgb") else f"{camera}_rgb"
-
-
-def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
-  """[T, H, W, 3] uint8 -> [T, size, size, 3] with area interpolation (a no-op at that size)."""
-  if frames.shape[1:3] == (size, size):
-    return frames
-  import cv2  # pylint: disable=import-outside-toplevel
-
-  return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
 
 
 def check_cameras(episodes: episodes_lib.EpisodeDataset, cameras: Sequence[str],
@@ -229,8 +221,8 @@ class OracleKeyframes:
   def _read(self, episode: int) -> np.ndarray:
     info = self.episodes.infos[episode]
     steps = keyframes.keyframe_indices(info.num_steps, self.cfg.num_imagined)
-    video = resize_frames(self.episodes.frames(episode, self.camera, steps),
-                          self.cfg.imagined_size)
+    video = frames_lib.resize_area(self.episodes.frames(episode, self.camera, steps),
+                                   (self.cfg.imagined_size,) * 2)
     video.setflags(write=False)  # shared by every sample of the episode through the LRU
     return video
 
@@ -314,13 +306,14 @@ class ActionDataset:
 
   def _frames(self, e: int, steps: np.ndarray) -> np.ndarray:
     """[S, N, H, W, 3] uint8 of every camera at ``steps``."""
-    size = self.cfg.image_size
+    size = (self.cfg.image_size,) * 2
     if not self._cache.size:
-      return np.stack([resize_frames(self.episodes.frames(e, cam, steps), size)
+      return np.stack([frames_lib.resize_area(self.episodes.frames(e, cam, steps), size)
                        for cam in self.cameras], axis=1)
     everything = np.arange(self.episodes.infos[e].num_steps)
-    stacks = self._cache.get(e, lambda: [resize_frames(self.episodes.frames(e, cam, everything),
-                                                       size) for cam in self.cameras])
+    stacks = self._cache.get(e, lambda: [
+      frames_lib.resize_area(self.episodes.frames(e, cam, everything), size)
+      for cam in self.cameras])
     return np.stack([s[steps] for s in stacks], axis=1)
 
   def example(self, index: int) -> dict[str, np.ndarray]:

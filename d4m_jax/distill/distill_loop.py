@@ -74,16 +74,19 @@ def distill(
   workdir = os.path.abspath(os.fspath(workdir))
   log = log_fn or logging.info
   rng = jax.random.key(config.seed)
-  state, shardings, abstract = dst.create_distill_state(
-    init_fn, teacher_params, teacher_shardings, g_optimizer, d_optimizer, rng, mesh, rules)
   ckpt = ckpt_lib.CheckpointManager(
     os.path.join(workdir, "ckpt"), max_to_keep=config.keep_checkpoints,
     save_interval_steps=max(config.save_every, 1), async_save=config.async_checkpointing)
   latest = ckpt.latest_step()
   if latest is not None:
-    del state
+    # Restore straight into the shardings: no initialiser to compile and run.
+    shardings, abstract = dst.abstract_distill_state(init_fn, teacher_params, g_optimizer,
+                                                     d_optimizer, rng, mesh, rules)
     state = ckpt.restore(latest, abstract)
     log(f"resumed distillation from {ckpt.directory} at step {latest}")
+  else:
+    state, shardings, _ = dst.create_distill_state(
+      init_fn, teacher_params, teacher_shardings, g_optimizer, d_optimizer, rng, mesh, rules)
   start = int(jax.device_get(state.step))
   last: dict[str, float] = {"step": start}
   if start >= config.num_steps:

@@ -117,16 +117,25 @@ def create_distill_state(
     ``(state, shardings, abstract_state)``; the abstract state (with ``.sharding``) is the
     checkpoint restore target.
   """
-  abstract = jax.eval_shape(init_fn, rng, teacher_params)
-  shardings = state_shardings(abstract, g_optimizer, d_optimizer, mesh, rules)
+  shardings, abstract = abstract_distill_state(init_fn, teacher_params, g_optimizer,
+                                               d_optimizer, rng, mesh, rules)
   with shd.use_mesh(mesh, rules):
     state = jax.jit(init_fn, in_shardings=(NamedSharding(mesh, PartitionSpec()),
                                            teacher_shardings),
                     out_shardings=shardings)(rng, teacher_params)
+  return state, shardings, abstract
+
+
+def abstract_distill_state(init_fn, teacher_params, g_optimizer, d_optimizer, rng, mesh: Mesh,
+                           rules: shd.Rules) -> tuple[DistillState, DistillState]:
+  """``(shardings, abstract_state)`` of ``create_distill_state`` without initialising: what
+  restoring a checkpoint needs (no second copy of the generator and its moments in memory)."""
+  abstract = jax.eval_shape(init_fn, rng, teacher_params)
+  shardings = state_shardings(abstract, g_optimizer, d_optimizer, mesh, rules)
   abstract = jax.tree.map(
     lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
   )
-  return state, shardings, abstract
+  return shardings, abstract
 
 
 def teacher_sharding(abstract_params, mesh: Mesh, rules: shd.Rules):

@@ -20,6 +20,7 @@ import os
 import re
 import numpy as np
 
+from d4m_jax.data import frames as frames_lib
 from d4m_jax.data.episodes import find_demo_files  # HDF5 discovery, shared with the reader
 
 _DEMO = re.compile(r"^demo_(\d+)$")
@@ -160,11 +161,8 @@ class EpisodeVideoClips:
     x = self._files[fi][key][start : start + self._span : self.frame_stride]
     if flip:
       x = x[:, ::-1]
-    if self.size is not None and tuple(x.shape[1:3]) != tuple(self.size):
-      import cv2  # pylint: disable=import-outside-toplevel
-
-      h, w = self.size
-      x = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x])
+    if self.size is not None:
+      x = frames_lib.resize_area(x, self.size)
     return np.ascontiguousarray(x)
 
   def batch(self, step: int, crop: bool = True) -> dict[str, np.ndarray]:

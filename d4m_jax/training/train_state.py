@@ -99,11 +99,24 @@ def create_train_state(
     ``(state, shardings, abstract_state)``; the abstract state (``ShapeDtypeStruct`` leaves with
     ``.sharding`` set) is the restore target for checkpoints.
   """
-  abstract = jax.eval_shape(init_fn, rng)
-  shardings = state_shardings(abstract, optimizer, mesh, rules)
+  shardings, abstract = abstract_train_state(init_fn, optimizer, rng, mesh, rules)
   with shd.use_mesh(mesh, rules):
     state = jax.jit(init_fn, out_shardings=shardings)(rng)
+  return state, shardings, abstract
+
+
+def abstract_train_state(
+  init_fn: Callable[[jax.Array], TrainState],
+  optimizer: optax.GradientTransformation,
+  rng: jax.Array,
+  mesh: Mesh,
+  rules: shd.Rules,
+) -> tuple[TrainState, TrainState]:
+  """``(shardings, abstract_state)`` without initialising (nothing compiled or allocated): what
+  restoring a checkpoint needs."""
+  abstract = jax.eval_shape(init_fn, rng)
+  shardings = state_shardings(abstract, optimizer, mesh, rules)
   abstract = jax.tree.map(
     lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
   )
-  return state, shardings, abstract
+  return shardings, abstract

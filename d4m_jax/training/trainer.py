@@ -121,7 +121,6 @@ def train(
   workdir = os.path.abspath(os.fspath(workdir))
   log = log_fn or logging.info
   rng = jax.random.key(config.seed)
-  state, shardings, abstract = ts_lib.create_train_state(init_fn, optimizer, rng, mesh, rules)
   ckpt = ckpt_lib.CheckpointManager(
     os.path.join(workdir, "ckpt"),
     max_to_keep=config.keep_checkpoints,
@@ -130,18 +129,21 @@ def train(
   )
   latest = ckpt.latest_step()
   if latest is not None:
-    del state
+    # Restore straight into the shardings: no initialiser to compile and run.
+    shardings, abstract = ts_lib.abstract_train_state(init_fn, optimizer, rng, mesh, rules)
     state = ckpt.restore(latest, abstract)
     data_state = ckpt.restore_metadata(latest).get("data")
     if data_state is not None and hasattr(dataset, "restore"):
       dataset.restore(data_state, latest)  # continue the saved epoch order exactly
     log(f"resumed from {ckpt.directory} at step {latest}")
-  elif init_params_from is not None:
-    params = init_params_from(abstract.params)
-    state = state.replace(params=jax.device_put(params, shardings.params))
-    if state.ema is not None:
-      state = state.replace(ema=jax.device_put(params, shardings.ema))
-    log("initialised parameters from init_params_from")
+  else:
+    state, shardings, abstract = ts_lib.create_train_state(init_fn, optimizer, rng, mesh, rules)
+    if init_params_from is not None:
+      params = init_params_from(abstract.params)
+      state = state.replace(params=jax.device_put(params, shardings.params))
+      if state.ema is not None:
+        state = state.replace(ema=jax.device_put(params, shardings.ema))
+      log("initialised parameters from init_params_from")
   start = int(jax.device_get(state.step))
   if start >= config.num_steps:  # a finished run: no step to compile
     log(f"already at step {start} of {config.num_steps}: nothing to train")

@@ -125,12 +125,12 @@ def test_train_then_evaluate_the_d4m_policy_in_closed_loop(world_model_dir, demo
 
 def test_sources_and_card_errors(world_model_dir, demos_dir, tmp_path):
   c = _config(world_model_dir, demos_dir, "auto")
-  assert train_action.resolve_source(c, train_action.world_model_spec(c)) == "world_model"
+  assert train_action.resolve_source(c, train_action.world_model_spec(**c.world_model)) == "world_model"
   c.world_model.dir = str(tmp_path)  # no distilled model there
-  assert train_action.resolve_source(c, train_action.world_model_spec(c)) == "oracle"
+  assert train_action.resolve_source(c, train_action.world_model_spec(**c.world_model)) == "oracle"
   c.imagination.source = "world_model"
   with pytest.raises(FileNotFoundError, match="holds no distilled world model"):
-    train_action.resolve_source(c, train_action.world_model_spec(c))
+    train_action.resolve_source(c, train_action.world_model_spec(**c.world_model))
   c.imagination.source = "dreams"
   with pytest.raises(ValueError, match="auto, world_model, oracle or none"):
     train_action.resolve_source(c, None)

@@ -12,6 +12,7 @@ import pytest
 
 from d4m_jax import text
 from d4m_jax.data import episodes, keyframes, latent_shards
+from d4m_jax.data import frames as frames_lib
 from d4m_jax.tokenizer import config as tok_config
 from d4m_jax.tokenizer import saved, upstream_names, vae
 from experiments import adapt, import_data, pretokenize
@@ -93,7 +94,7 @@ def test_pretokenize_to_shards_then_adapt(tmp_path):
     infos = ds.infos
     # The first clip, encoded directly, for comparison with what the shard holds.
     steps0 = keyframes.keyframe_indices(infos[0].num_steps, 13)
-    video0 = pretokenize._resize(ds.frames(0, "agentview_rgb", steps0), (64, 64))
+    video0 = frames_lib.resize_area(ds.frames(0, "agentview_rgb", steps0), (64, 64))
   assert summary["clips"] == 3 and summary["shards"] == ["shard-00000.npz", "shard-00001.npz"]
   assert summary["latent_shape"] == [4, 8, 8, 16]  # 13 = 1 + 4*3 frames -> 4 latents, 64/8 = 8
   data = latent_shards.LatentShardDataset(shard_dir, batch_size=2, text_tokens=16)
