@@ -43,11 +43,46 @@ def torch_uniform_init(fan_in: int):
 def _conv(x, kernel, bias, strides: Sequence[int], padding, dtype):
   """N-d conv (1 batch dim, channels last) with the kernel's spatial rank, in ``dtype``."""
   nd = kernel.ndim - 2
-  spec = {3: ("NDHWC", "DHWIO", "NDHWC"), 2: ("NHWC", "HWIO", "NHWC")}[nd]
-  y = jax.lax.conv_general_dilated(
-    x.astype(dtype), kernel.astype(dtype), tuple(strides), padding, dimension_numbers=spec
-  )
+  x, kernel = x.astype(dtype), kernel.astype(dtype)
+  if nd == 3 and jax.default_backend() == "cpu":
+    y = _conv3d_as_2d(x, kernel, tuple(strides), padding)
+  else:
+    spec = {3: ("NDHWC", "DHWIO", "NDHWC"), 2: ("NHWC", "HWIO", "NHWC")}[nd]
+    y = jax.lax.conv_general_dilated(x, kernel, tuple(strides), padding, dimension_numbers=spec)
   return y + bias.astype(dtype)
+
+
+def _conv3d_as_2d(x, kernel, strides: tuple[int, int, int], padding):
+  """A 3D conv as one 2D conv over frames whose channels hold the ``k_t`` time taps.
+
+  XLA:CPU lowers 3D convolutions to a generic loop that ran 4-15x slower (forward + backward)
+  than its 2D convolutions on this VAE's shapes ([1, 11, 64, 64, 8], [1, 7, 32, 32, 16], 2-core
+  CPU), so on the CPU the ``k_t`` shifted frame stacks are concatenated on the channel axis
+  (``k_t``x the input's memory) and convolved with the kernel reshaped to
+  ``[kH, kW, k_t * C_in, C_out]``: the same sum of products. GPUs keep cuDNN's 3D convolution.
+
+  Args:
+    x: [B, T, H, W, C_in]. kernel: [kT, kH, kW, C_in, C_out].
+    strides: (time, height, width). padding: ((t0, t1), (h0, h1), (w0, w1)).
+
+  Returns:
+    [B, T_out, H_out, W_out, C_out].
+  """
+  (t0, t1), hpad, wpad = padding
+  if t0 or t1:
+    x = jnp.pad(x, ((0, 0), (t0, t1), (0, 0), (0, 0), (0, 0)))
+  b, t, h, w, c = x.shape
+  kt, kh, kw, _, c_out = kernel.shape
+  st = strides[0]
+  t_out = (t - kt) // st + 1
+  if t_out < 1:
+    raise ValueError(f"conv3d: {t} frames (after padding) are fewer than the kernel's {kt}")
+  taps = [x[:, i : i + st * (t_out - 1) + 1 : st] for i in range(kt)]  # each [B, T_out, H, W, C]
+  stacked = jnp.concatenate(taps, axis=-1).reshape(b * t_out, h, w, kt * c)
+  k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(kh, kw, kt * c, c_out)
+  y = jax.lax.conv_general_dilated(stacked, k2, strides[1:], (hpad, wpad),
+                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  return y.reshape((b, t_out) + y.shape[1:])
 
 
 class CausalConv3d(nnx.Module):

@@ -10,7 +10,7 @@ Variants:
              latents [3, 8, 8, 16] with hash text embeddings -> a 4-block, 128-wide teacher
              adapted on them -> distillation -> the table; sized for 2 CPU cores.
   gpu        `cpu` scaled for one GPU: 32 demos, a 256-wide 8-block teacher (2,000 steps), 1,000
-             distillation steps, 16 evaluation videos (not yet run on a GPU).
+             distillation steps, 16 evaluation videos; 445 s on one H100 (docs/benchmarks.md).
   tiny       synthetic latents, no MJX / tokenizer stages, a few steps; latents are shown
              through a fixed "latent preview" (not a tokenizer), so its metrics only exercise
              the plumbing (tests).
@@ -113,7 +113,7 @@ def get_config(variant: str = "cpu") -> ml_collections.ConfigDict:
     c.teacher.data.text_tokens = c.pretokenize.text_length
     c.teacher.trainer.num_steps = 200
   elif variant == "gpu":
-    # One-GPU version of `cpu` (untested on a GPU so far): more demos, wider nets, longer runs.
+    # One-GPU version of `cpu`: more demos, wider nets, longer runs (445 s on one H100).
     c.collect.episodes = c.collect.batch_size = 32
     c.tokenizer.data.height = c.tokenizer.data.width = 64
     c.tokenizer.data.batch_size = 8  # whole 9-frame clips (the tiny recipe's batch 1 is for CPUs)

@@ -14,13 +14,17 @@ Variants:
           LIBERO-Spatial task-0 demos, 1 held out), on a shared 2-core CPU (2026-12-12): held-out
           whole-frame PSNR 19.1 dB / SSIM 0.72 (2 clips; 18.4 / 0.69 on 8 held-out clips, 15.8 /
           0.59 on the held-out demo's 9-keyframe clip), the scene clearly visible but the arm
-          blurred, at 1.5 s of CPU per step (about 10-12 min on an idle 2-core machine). The old
+          blurred (17.97 dB / 0.66 on 2 clips after the CPU conv change below: float rounding
+          differs, so runs differ by about 1 dB). A step costs 0.3-0.45 s of CPU since 3D convs
+          run as 2D convs on the CPU (`tokenizer.layers._conv3d_as_2d`; 1.4-1.5 s before). The
+          same recipe at batch 8 for 4,000 steps (distill `gpu`, one H100, 196 s) reaches
+          26.68 dB / 0.9235 SSIM on 4 held-out clips. The old
           recipe (width 16, 16 x 16 crops, batch 4, lr 2e-3, 200-300 steps) gave 11.3-12.7 dB
           with flat grey frames, below the 18.6 dB of the training set's mean image: crops hide
           where in the (fixed) scene a pixel is, and 200 updates are too few. Eval PSNR was
           15.7 / 17.5 / 19.1 dB after 200 / 400 / 600 steps; resuming for 300 more (schedule
-          stretched to 900) gave 19.8 dB / 0.76, so gains are slowing and 24 dB / 0.85 needs
-          far more steps (a GPU run: set optim.cycle_lengths = (trainer.num_steps,) too).
+          stretched to 900) gave 19.8 dB / 0.76, so gains are slowing on the CPU budget (set
+          optim.cycle_lengths = (trainer.num_steps,) with more steps).
   test    `tiny` at base width 8 on 5-frame 16 x 16 clips for a few steps (CI).
   wan2.1  fine-tunes the released Wan2.1 VAE (`model.init_from`, a .safetensors / .npz / .pth
           state dict with upstream names) on 17-frame 128 x 128 clips in bf16 compute (GPU).

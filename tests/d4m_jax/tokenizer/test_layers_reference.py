@@ -110,3 +110,25 @@ def test_identity_shortcut_block_matches_reference(small_vae, small_cfg):
   want = ref_residual_block(_to_ncthw(x), sd, "decoder.middle.0")
   y, _ = jax.jit(lambda v: block(v))(x)
   np.testing.assert_allclose(_to_ncthw(y), want, atol=ATOL, rtol=0)
+
+
+def test_cpu_conv3d_as_2d_equals_the_3d_convolution():
+  """The CPU lowering (time taps folded into channels, `layers._conv3d_as_2d`) is the same conv
+  as `lax.conv_general_dilated` in 3D (the GPU path) for the strides and paddings the VAE uses."""
+  import jax.numpy as jnp
+  from d4m_jax.tokenizer import layers
+
+  cases = [((3, 3, 3), (1, 1, 1), ((0, 0), (1, 1), (1, 1))),  # causal 3x3x3 (cache concatenated)
+           ((3, 1, 1), (2, 1, 1), ((0, 0), (0, 0), (0, 0))),  # downsample3d's time conv
+           ((1, 1, 1), (1, 1, 1), ((0, 0), (0, 0), (0, 0))),  # 1x1x1 shortcut
+           ((3, 3, 3), (1, 2, 2), ((2, 0), (1, 1), (0, 1)))]  # time padding, spatial stride
+  rng = np.random.default_rng(0)
+  for k, strides, pad in cases:
+    x = jnp.asarray(rng.normal(size=(2, 7, 8, 8, 4)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=k + (4, 5)), jnp.float32)
+    ours = layers._conv3d_as_2d(x, w, strides, pad)
+    ref = jax.lax.conv_general_dilated(x, w, strides, pad,
+                                       dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    assert ours.shape == ref.shape, (k, strides, ours.shape, ref.shape)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(ref), atol=ATOL * 10, rtol=1e-5,
+                               err_msg=f"kernel {k} strides {strides} padding {pad}")
