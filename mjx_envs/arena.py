@@ -211,6 +211,18 @@ def make_arena(kind: ArenaKind) -> mujoco.MjSpec:
   return spec
 
 
+def workspace_offset(kind: ArenaKind) -> tuple[float, float]:
+  """World xy that the arena's BDDL region ranges are measured from [m].
+
+  LIBERO's problem classes pass their table offset as `workspace_offset`: the table-zone sites
+  (`_load_sites_in_arena`) and the placement samplers (`reference_pos`) both add it to a region's
+  `(x_min, y_min, x_max, y_max)`. Only the study table is off the origin (-0.2, 0); the floor
+  arena has no table and an offset of zero.
+  """
+  _check_kind(kind)
+  return tuple(_TABLES[kind][1][:2]) if has_table(kind) else (0.0, 0.0)
+
+
 def table_top_z(kind: ArenaKind) -> float:
   """Height of the surface objects rest on: the table top, or the floor (0)."""
   _check_kind(kind)

@@ -16,23 +16,36 @@ Modules:
   grasps.py    grasp candidates per object shape (bowl rim, box axis)
   obstacles.py the other objects and fixture parts as rounded boxes; grasp clearance scores
   poses.py     quaternion arithmetic: grasp orientations, rotation errors, norm caps
-  scripted.py  the batched finite-state machine `ScriptedExpert` and `make_expert`
+  scripted.py  the batched pick-and-place finite-state machine `ScriptedExpert`
+  skills.py    `MoveSkill`: a batched move sequence with a goal check (the multi-stage skills)
+  articulated.py  drawer open / close and knob turn skills on fixture joints
+  push.py      pushing an object too wide to grasp (a plate) into a table region
+  sequence.py  `SequenceExpert`: skills one after the other, per world
+  planner.py   `plan_stages(problem, scene)` and `make_expert(env)` for any task
 """
 
 from mjx_envs.experts.config import PHASES, ExpertConfig
 from mjx_envs.experts.grasps import GraspSet, grasp_set
-from mjx_envs.experts.scripted import SAFE_ACTION, ExpertCarry, ScriptedExpert, make_expert
+from mjx_envs.experts.planner import Stage, make_expert, plan_stages
+from mjx_envs.experts.scripted import SAFE_ACTION, ExpertCarry, ScriptedExpert
+from mjx_envs.experts.sequence import SequenceExpert
+from mjx_envs.experts.skills import Move, MoveSkill
 from mjx_envs.experts.spec import TaskSpec, task_spec
 
 __all__ = [
   "ExpertCarry",
   "ExpertConfig",
   "GraspSet",
+  "Move",
+  "MoveSkill",
   "PHASES",
   "SAFE_ACTION",
   "ScriptedExpert",
+  "SequenceExpert",
+  "Stage",
   "TaskSpec",
   "grasp_set",
   "make_expert",
+  "plan_stages",
   "task_spec",
 ]

@@ -17,6 +17,14 @@ close along (the Panda's pads sit +-~4 cm from the grip site along the hand's y 
   object's top and the pads above the support. An axis wider than the hand opens is not a
   candidate.
 
+LIBERO-10's objects fall into these two kinds: the mugs are rims (their hidden "grip" boxes,
+`objects.kitchenware`), the moka pot is a box pinched across its upper chamber (5.4 cm), and the
+black book, standing upright, a box pinched across its 2.9 cm thickness at its top edge (its 11 cm
+width is too wide). A mug's handle renders only, so it would not stop the fingers but would be
+drawn through the outer pad: rim candidates within 45 degrees of a render-only part that sticks
+out beyond the pinched walls (`_decor_angles`) are dropped, leaving the three walls away from
+the handle. The frying pan's highest box is its handle (2.4 cm), which no LIBERO-10 task moves.
+
 `candidate_grasps` turns the static candidates into world poses from the privileged object pose;
 `obstacles.score_grasps` ranks them.
 """
@@ -107,6 +115,23 @@ def collision_extent(model: ObjectModel) -> tuple[float, float]:
   return min(e[0] for e in extents), max(e[1] for e in extents)
 
 
+# A rim candidate this close (in angle about the object's axis) to a protruding render-only part is
+# dropped: the outer pad, ~1 cm wide, would pass through it.
+DECOR_CLEARANCE = math.pi / 4
+
+
+def _decor_angles(model: ObjectModel, rims) -> list[float]:
+  """Directions (object frame, about +z) of visible render-only geoms centred beyond the outer
+  face of the rim walls `rims`: parts that stick out, such as a mug's handle."""
+  outer = max(math.hypot(g.pos[0], g.pos[1]) + g.size[0] for g in rims)
+  return [math.atan2(g.pos[1], g.pos[0]) for g in model.geoms
+          if g.visible and not g.collide and math.hypot(g.pos[0], g.pos[1]) > outer]
+
+
+def _angle_gap(a: float, b: float) -> float:
+  return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
 def grasp_set(model: ObjectModel) -> GraspSet:
   """The grasp candidates of a movable object (see the module docstring).
 
@@ -122,11 +147,14 @@ def grasp_set(model: ObjectModel) -> GraspSet:
   rims = [g for g in colliding if g.layer == "grip" and g.type in ("box", "capsule")]
   if rims:
     points, axes, tilts, widths = [], [], [], []
+    decor = _decor_angles(model, rims)
     for g in rims:
       axis = _quat_mat(g.quat)[:, 2]
       if axis[2] < 0:
         axis = -axis
       phi = math.atan2(g.pos[1], g.pos[0])
+      if any(_angle_gap(phi, a) < DECOR_CLEARANCE for a in decor):
+        continue
       radial = np.array([math.cos(phi), math.sin(phi), 0.0])
       cap_top = geom_z_extent(g)[1]
       z = cap_top - RIM_BELOW_TOP

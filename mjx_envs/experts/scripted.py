@@ -46,6 +46,9 @@ from mjx_envs.experts.spec import TaskSpec, task_spec
 
 # Sent to a world whose observation is not finite: arm still, gripper open (the settle action).
 SAFE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN)
+# `extras["done"]`: retreating and within this distance of the retreat point, or this long in it.
+RETREAT_DONE_DISTANCE = 0.02  # m
+RETREAT_DONE_STEPS = 30
 
 
 @struct.dataclass
@@ -107,16 +110,17 @@ class ScriptedExpert:
   def _place_target(self, obs, grasp_local_z):
     """(xy [2], z [] of the object origin) where the object is let go."""
     s, c = self.spec, self.config
-    target = obs["privileged/goal_target_pos"]
+    target = obs[f"privileged/{s.target_key}_pos"]
+    size = obs[f"privileged/{s.target_key}_size"]
     gs = s.grasp
     if s.relation == "On" and s.target_is_object:
       z = target[2] + s.target_top - gs.bottom_z + c.place_hover
     elif s.relation == "On":  # a region site: rest on its top face
-      z = target[2] + obs["privileged/goal_target_size"][2] - gs.bottom_z + c.place_hover
+      z = target[2] + size[2] - gs.bottom_z + c.place_hover
     else:
       # In a region: as low as the palm may go above the region's top (a basket's walls), but
       # with the origin inside the region.
-      top = target[2] + obs["privileged/goal_target_size"][2]
+      top = target[2] + size[2]
       palm_z = top + c.container_palm_clearance - grasps.PALM_ABOVE_SITE
       z = jnp.minimum(palm_z - grasp_local_z, top - 0.02)
     return target[:2], z
@@ -366,7 +370,11 @@ class ScriptedExpert:
       carry_bottom=carry_bottom,
       regrasps=carry.regrasps + dropped.astype(jnp.int32), prev_opening=opening,
       squeezed=squeezed.astype(jnp.int32))
-    extras = {"phase": carry.phase, "regrasps": carry.regrasps, "candidate": carry.candidate}
+    # Done (for `sequence.SequenceExpert`): the retreat has reached its point above the release.
+    done = (phase == RETREAT) & ((jnp.linalg.norm(retreat_t - eef) < RETREAT_DONE_DISTANCE)
+                                 | (tp >= RETREAT_DONE_STEPS))
+    extras = {"phase": carry.phase, "regrasps": carry.regrasps, "candidate": carry.candidate,
+              "done": done}
     return carry, action, extras
 
   # ---- batched API -----------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""`TaskSpec`: the static facts of a pick-and-place goal that the expert reads from an env."""
+"""`TaskSpec`: the static facts of one pick-and-place goal predicate that the expert reads."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import mujoco
 
 from mjx_envs.experts import grasps, obstacles
 from mjx_envs.robot import panda
+from mjx_envs.tasks import libero_env
 
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-  """Static facts of one pick-and-place goal, taken from the env."""
+  """Static facts of one pick-and-place goal predicate, taken from the env."""
 
   obj: str  # object to move
   relation: str  # "On" or "In"
@@ -22,23 +23,49 @@ class TaskSpec:
   target_top: float  # collision top of the target object above its origin (On object)
   obstacles: obstacles.ObstacleTable  # the other objects and the fixtures' parts
   shoulder: tuple[float, float, float]  # world position of the Panda's joint 2 (fixed)
+  # Observation keys `privileged/<target_key>_pos` / `_size` holding the place target: the first
+  # goal's `goal_target`, or `goal<i>_target` for goal predicate i (`LiberoTaskEnv`).
+  target_key: str = "goal_target"
 
 
-def task_spec(env) -> TaskSpec:
-  """Reads the goal and object shapes of a `LiberoTaskEnv` (or anything with `.problem`/`.scene`).
+def shoulder_position(scene) -> tuple[float, float, float]:
+  """World position of the Panda's joint 2: it sits on joint 1's axis, so it never moves."""
+  m = scene.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_kinematics(m, d)
+  pos = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, panda.LINK_BODIES[2])]
+  return tuple(float(x) for x in pos)
+
+
+def task_spec(env, goal_index: int | None = None) -> TaskSpec:
+  """Reads one `On`/`In` goal predicate and the object shapes of a `LiberoTaskEnv`.
+
+  Args:
+    env: a `LiberoTaskEnv` (or anything with `.problem` / `.scene`).
+    goal_index: which goal predicate to serve. None: the goal must be exactly one predicate (the
+      single-stage expert); an int: predicate `goal_index` of a multi-predicate goal, whose target
+      the expert then reads from `privileged/goal<i>_target_pos` (multi-stage experts).
 
   Raises:
-    ValueError: a goal that is not one `On`/`In` of a movable object (naming the task file).
+    ValueError: the chosen predicate is not `On`/`In` of a movable object, or (goal_index None)
+      the goal has more than one predicate; the message names the task file.
   """
   problem, scene = env.problem, env.scene
   goal = problem.goal
-  if not goal or goal[0].name not in ("On", "In") or len(goal[0].args) != 2:
+  if goal_index is None:
+    if len(goal) > 1:
+      raise ValueError(f"{problem.source}: the scripted expert handles one goal predicate, got "
+                       f"{len(goal)}")
+    index, key = 0, "goal_target"
+  else:
+    if not 0 <= goal_index < len(goal):
+      raise ValueError(f"{problem.source}: goal_index {goal_index} out of range: the goal has "
+                       f"{len(goal)} predicate(s)")
+    index, key = goal_index, libero_env.goal_target_key(len(goal), goal_index)
+  if not goal or goal[index].name not in ("On", "In") or len(goal[index].args) != 2:
     raise ValueError(f"{problem.source}: the scripted expert needs a goal (On|In <object> "
                      f"<target>), got {[(p.name, p.args) for p in goal]}")
-  if len(goal) > 1:
-    raise ValueError(f"{problem.source}: the scripted expert handles one goal predicate, got "
-                     f"{len(goal)}")
-  relation, (obj, target) = goal[0].name, goal[0].args
+  relation, (obj, target) = goal[index].name, goal[index].args
   models = scene.object_models
   if obj not in models or not models[obj].movable:
     raise ValueError(f"{problem.source}: goal object {obj!r} is not a movable object")
@@ -46,12 +73,8 @@ def task_spec(env) -> TaskSpec:
   if relation == "In" and target_is_object:
     raise ValueError(f"{problem.source}: In({obj}, {target}) needs a region site as target")
   target_top = grasps.collision_extent(models[target])[1] if target_is_object else 0.0
-  m = scene.mj_model
-  d = mujoco.MjData(m)
-  mujoco.mj_kinematics(m, d)  # joint 2 sits on joint 1's axis: its position never changes
-  shoulder = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, panda.LINK_BODIES[2])]
   return TaskSpec(
     obj=obj, relation=relation, target=target, target_is_object=target_is_object,
     grasp=grasps.grasp_set(models[obj]), target_top=target_top,
     obstacles=obstacles.ObstacleTable.from_scene(scene, obj),
-    shoulder=tuple(float(x) for x in shoulder))
+    shoulder=shoulder_position(scene), target_key=key)

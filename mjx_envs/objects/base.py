@@ -180,6 +180,11 @@ class ObjectModel:
     bottom_z: height of the lowest point above the body origin (<= 0 when the origin is at the
       centre): a resting object's origin is `-bottom_z` above its support.
     top_z: height of the highest point above the origin; what a stacked object rests on.
+    yaw_range: `(lo, hi)` [rad] of the yaw the initial-state sampler draws for a movable object,
+      in this model's frame: LIBERO's per-object `rotation` turned into the yaw its placement
+      samplers produce (see `mjx_envs.tasks.init_states`), for stand-ins whose facing matters (a
+      mug's handle). None: placed at yaw 0 without a draw, which keeps the shipped states of the
+      suites whose objects have none (LIBERO-Spatial/-Object/-Goal, referring) as they are.
   """
 
   type_name: str
@@ -192,8 +197,12 @@ class ObjectModel:
   radius: float = 0.0
   bottom_z: float = 0.0
   top_z: float = 0.0
+  yaw_range: tuple[float, float] | None = None
 
   def __post_init__(self):
+    if self.yaw_range is not None and (not self.movable or self.yaw_range[0] > self.yaw_range[1]):
+      raise ValueError(f"{self.name}: yaw_range {self.yaw_range} needs a movable object and "
+                       "lo <= hi")
     if self.movable and self.articulations:
       raise ValueError(f"{self.name}: movable objects cannot have articulations")
     if self.movable and self.mass <= 0:
@@ -218,14 +227,22 @@ class ObjectModel:
   def free_joint_name(self) -> str:
     return f"{self.name}_joint0"
 
-  def footprint(self) -> tuple[float, float]:
-    """Half-extents (x, y) of the box around every geom, centred on the origin (object frame)."""
+  def footprint(self, yaw: float = 0.0) -> tuple[float, float]:
+    """Half-extents (x, y) of the box around every geom, centred on the origin.
+
+    Args:
+      yaw: the object's yaw [rad]; the result is the world-axis box around the turned footprint
+        (at 0, the object-frame box itself).
+    """
     hx = hy = 0.0
     for g in self.geoms:
       ex, ey = _xy_extent(g)
       hx = max(hx, abs(g.pos[0]) + ex)
       hy = max(hy, abs(g.pos[1]) + ey)
-    return hx, hy
+    if yaw == 0.0:
+      return hx, hy
+    c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+    return c * hx + s * hy, s * hx + c * hy
 
   def layer_bodies(self) -> dict[str, str]:
     """Body name of each contact layer the object uses ("base" is the root body)."""

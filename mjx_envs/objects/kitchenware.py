@@ -15,6 +15,16 @@ MJX pays for every candidate geom pair:
   (other objects and the robot, never its support); handle, spout and lid knob render only;
 - the frying pan is a flat floor box (base layer) and a handle box in the "body" layer; its rim
   renders only.
+Facing (`ObjectModel.yaw_range`, drawn by the init-state sampler). LIBERO turns every mug class by
+a fixed -pi/2 "about x" and the moka pot by 0, which its samplers turn into world yaws of -pi/2 and
+pi (`mjx_envs.tasks.init_states`). In LIBERO's asset frames the porcelain mug's handle is on -x,
+the other two mugs' on +x and the moka pot's on +y (their collision boxes), so in the world the
+porcelain mug's handle points to +y (agentview's right) and the yellow-and-white and red mugs' and
+the moka pot's to -y. These stand-ins have their handles on +x (mugs) and -x (moka pot); their
+yaws below put the handles where LIBERO's are. The frying pan keeps yaw 0 (handle to -x, towards
+the robot; LIBERO's points to +y): no LIBERO-10 task moves it, and the sampler's footprint boxes
+are symmetric about the origin, so a handle along y would block the table on both sides of it.
+
 Masses: scanned objects in LIBERO weigh tens of grams (the bowl 0.058 kg); these get 0.1-0.15 kg,
 at or above `base.HOPE_MIN_MASS`, for the reason given in `mjx_envs.objects.groceries._mass`
 (lighter objects were shot out of MJX grasps by the 20 N finger servos).
@@ -39,8 +49,8 @@ MUG_WALL = 0.005
 MUG_MASS = 0.1
 
 
-def _mug(type_name: str, name: str, radius: float, height: float, body_rgba,
-         accent_rgba) -> ObjectModel:
+def _mug(type_name: str, name: str, radius: float, height: float, body_rgba, accent_rgba,
+         handle_yaw: float) -> ObjectModel:
   """A mug: foot box, flared render walls with grip boxes, an accent band and a side handle.
 
   Args:
@@ -50,6 +60,8 @@ def _mug(type_name: str, name: str, radius: float, height: float, body_rgba,
     body_rgba: colour of the walls and foot.
     accent_rgba: colour of the band under the rim and of the handle (the "yellow" of the
       yellow-and-white mug).
+    handle_yaw: world direction of the handle in LIBERO's initial states [rad] (module
+      docstring); the handle is on +x here, so this is also the sampled yaw.
   """
   walls = ring_walls(8, radius - 0.002, radius, 0.005, height, MUG_WALL, body_rgba)
   handle_x = radius + 0.012
@@ -65,22 +77,23 @@ def _mug(type_name: str, name: str, radius: float, height: float, body_rgba,
          collide=False),
   ) + walls
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=MUG_MASS,
-                     radius=radius + MUG_WALL, bottom_z=0.0, top_z=height)
+                     radius=radius + MUG_WALL, bottom_z=0.0, top_z=height,
+                     yaw_range=(handle_yaw, handle_yaw))
 
 
 def porcelain_mug(name: str) -> ObjectModel:
   """The white mug: 0.08 m across, 0.075 m tall."""
-  return _mug("porcelain_mug", name, 0.038, 0.075, PORCELAIN_WHITE, PORCELAIN_WHITE)
+  return _mug("porcelain_mug", name, 0.038, 0.075, PORCELAIN_WHITE, PORCELAIN_WHITE, math.pi / 2)
 
 
 def white_yellow_mug(name: str) -> ObjectModel:
   """The yellow-and-white mug: white body, yellow band and handle; 0.08 m across, 0.08 m tall."""
-  return _mug("white_yellow_mug", name, 0.038, 0.08, PORCELAIN_WHITE, MUG_YELLOW)
+  return _mug("white_yellow_mug", name, 0.038, 0.08, PORCELAIN_WHITE, MUG_YELLOW, -math.pi / 2)
 
 
 def red_coffee_mug(name: str) -> ObjectModel:
   """The red coffee mug: 0.08 m across, 0.07 m tall."""
-  return _mug("red_coffee_mug", name, 0.038, 0.07, MUG_RED, MUG_RED)
+  return _mug("red_coffee_mug", name, 0.038, 0.07, MUG_RED, MUG_RED, -math.pi / 2)
 
 
 MOKA_LOWER_HALF = (0.03, 0.03, 0.028)  # boiler: half-extents; it stands on its bottom face
@@ -111,8 +124,10 @@ def moka_pot(name: str) -> ObjectModel:
     box((0.009, 0.005, 0.004), (-ux - 0.008, 0, upper_z + 0.022), BAKELITE, collide=False),
     box((0.009, 0.005, 0.004), (-ux - 0.008, 0, upper_z - 0.028), BAKELITE, collide=False),
   )
+  # Handle on -x here; LIBERO's points to world -y (module docstring): a quarter turn.
   return ObjectModel("moka_pot", name, movable=True, geoms=geoms, mass=MOKA_MASS,
-                     radius=math.hypot(lx, ly), bottom_z=0.0, top_z=MOKA_HEIGHT)
+                     radius=math.hypot(lx, ly), bottom_z=0.0, top_z=MOKA_HEIGHT,
+                     yaw_range=(math.pi / 2, math.pi / 2))
 
 
 FRYPAN_FLOOR_HALF = (0.075, 0.075, 0.004)

@@ -29,7 +29,8 @@ The numbers themselves live in `panda_params.py`, each with its source ([FCI], [
 * **Geometry (ours)**: visual geoms are primitive capsules, cylinders and boxes sized to the Panda's
   silhouette, white links with dark-grey joint housings, group 1, no collision. Collision is three
   capsules only: the hand (along the finger axis) and the two finger pads (vertical, 8 mm thick,
-  2.2 cm tall, friction (2, 0.05, 1e-4) [RS]), category GRIPPER (`mjx_envs.collision`), group 3.
+  2.2 cm tall, friction (2, 0.05, 1e-4) [RS]; see `panda_params.PAD_FRICTION` for its MJX pinch
+  problem on light boxes), category GRIPPER (`mjx_envs.collision`), group 3.
   Capsules, not boxes (robosuite's pads are boxes): MJX-JAX's box-box manifold repeats contact
   points when the incident face is clipped to fewer than four corners, and each repeated point is
   one more soft constraint row pushing the same way, so a pad or the palm pressed on a box-shaped

@@ -12,11 +12,21 @@ regenerates the files.
 How a row is made (C MuJoCo, so it is fast and deterministic on one platform):
 1. A `numpy.random.Generator` seeded from the suite and task name (`task_seed`).
 2. Fixtures: position uniform in their init region's range, yaw uniform in `:yaw_rotation`.
-   Articulations follow init predicates (`Open` -> drawer at -0.15, else closed).
+   Articulations follow init predicates (`Open` -> drawer at -0.15, else closed). Region ranges
+   are relative to the arena's workspace offset (`scene.world_ranges`; LIBERO's `reference_pos`).
 3. Objects, supports first: `On x <table/floor region>` samples xy uniformly in the range;
    `On x <object>` centres x on it (+-5 mm); `On/In x <fixture site>` samples within the site box
    (kept inside by the object's radius; within 1 cm of the centre for `In`). The height comes from
-   a ray cast down onto the collision geometry below, plus 2 mm of clearance.
+   a ray cast down onto the collision geometry below, plus 2 mm of clearance. Then the yaw, for
+   objects with an `ObjectModel.yaw_range` only (no draw otherwise, so suites without such objects
+   reproduce their shipped files): uniform in it.
+   LIBERO's facts (libero/envs/regions/workspace_region_sampler.py, objects/*.py): a movable
+   object's sampled rotation is its class's `rotation` range about `rotation_axis`, never the
+   region's `:yaw_rotation` (that is for fixtures); the table samplers build the quaternion in
+   robosuite's xyzw order and `set_joint_qpos` stores it as MuJoCo's wxyz, so an angle t about
+   "x" lands as a pure yaw of pi - t. Every LIBERO object class has a fixed rotation (lo == hi)
+   except the books, (-pi/2, -pi/4) -> yaw in [-3pi/4, -pi/2]; `yaw_range` is that yaw moved into
+   the stand-in's frame (`mjx_envs.objects.kitchenware`, `study`).
 4. Arm joints: LIBERO's nominal `init_qpos` + N(0, 0.02^2) per joint; fingers at their init.
 5. Rejection: any penetrating contact, or two footprints (boxes around each object's geoms)
    overlapping on the table or floor.
@@ -50,7 +60,8 @@ import numpy as np
 from mjx_envs.bddl import ProblemSpec
 from mjx_envs.robot import panda
 from mjx_envs.tasks import predicates
-from mjx_envs.tasks.scene import Scene
+from mjx_envs.objects.base import yaw_quat
+from mjx_envs.tasks.scene import Scene, world_ranges
 
 N_STATES = 50
 ARM_NOISE_STD = 0.02  # rad; the spread observed in LIBERO's saved init states
@@ -84,7 +95,7 @@ class _Placement:
   name: str
   xy: np.ndarray
   support: str  # "arena", an object name, or a site name
-  half: tuple[float, float]  # footprint half-extents (objects keep yaw 0)
+  half: tuple[float, float]  # world-axis footprint half-extents at the sampled yaw
 
 
 class Sampler:
@@ -158,7 +169,7 @@ class Sampler:
       for p in self.problem.init:
         if p.name == "On" and p.args[0] == name:
           region = self.problem.region(p.args[1])
-      x0, y0, x1, y1 = region.ranges[0]
+      x0, y0, x1, y1 = world_ranges(region, self.scene.arena_kind)
       yaw = rng.uniform(*region.yaw_rotation[0]) if region.yaw_rotation else 0.0
       d.mocap_pos[e.mocap_id] = [rng.uniform(x0, x1), rng.uniform(y0, y1), self.scene.surface_z]
       d.mocap_quat[e.mocap_id] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
@@ -194,9 +205,10 @@ class Sampler:
         best = dist
     return 3.0 - best if np.isfinite(best) else self.scene.surface_z
 
-  def _set_object(self, name, xyz):
+  def _set_object(self, name, xyz, yaw=None):
     e = self.scene.entities[name]
-    self.d.qpos[e.qpos_adr:e.qpos_adr + 7] = [*xyz, 1.0, 0.0, 0.0, 0.0]
+    quat = (1.0, 0.0, 0.0, 0.0) if yaw is None else yaw_quat(yaw)
+    self.d.qpos[e.qpos_adr:e.qpos_adr + 7] = [*xyz, *quat]
 
   def _sample_once(self, rng) -> bool:
     m, d = self.m, self.d
@@ -230,14 +242,14 @@ class Sampler:
         xy = d.site_xpos[sid][:2] + offset[:2]
         support = where
       else:
-        region = self.problem.region(where)
-        x0, y0, x1, y1 = region.ranges[0]
+        x0, y0, x1, y1 = world_ranges(self.problem.region(where), self.scene.arena_kind)
         xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
         support = "arena"
+      yaw = None if model.yaw_range is None else float(rng.uniform(*model.yaw_range))
       z = self._support_height(*xy) - model.bottom_z + CLEARANCE
-      self._set_object(obj, (xy[0], xy[1], z))
+      self._set_object(obj, (xy[0], xy[1], z), yaw)
       mujoco.mj_forward(m, d)
-      placed.append(_Placement(obj, xy, support, model.footprint()))
+      placed.append(_Placement(obj, xy, support, model.footprint(yaw or 0.0)))
     return self._valid_layout(placed)
 
   def _valid_layout(self, placed) -> bool:

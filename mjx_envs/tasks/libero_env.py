@@ -16,6 +16,9 @@ Privileged observations for scripted experts (float32):
   privileged/goal_object_pos [3], privileged/goal_object_quat [4]: the goal's first argument
   privileged/goal_target_pos [3]  the goal's second argument: an object origin or a site centre
   privileged/goal_target_size [3] the site's half-size (zeros when the target is an object)
+  privileged/goal<i>_target_pos [3], privileged/goal<i>_target_size [3]: the same for goal
+                                  predicate i of every two-argument goal (On/In), i from 0, in
+                                  tasks whose goal has several predicates (`goal_target_key`)
   privileged/<fixture>_qpos  [k]  articulation joints of fixtures that have them
   privileged/<fixture>_pos   [3], privileged/<fixture>_quat [4] (xyzw): pose of every mocap
                                   fixture (cabinet, stove), so experts can avoid its parts
@@ -41,6 +44,17 @@ from mjx_envs.tasks.predicates import GoalChecker
 def default_config(suite: str) -> ManipulationConfig:
   """`ManipulationConfig` with the suite's episode length (220 Spatial, 280 Object)."""
   return ManipulationConfig(episode_length=suites.get_suite(suite).max_episode_steps)
+
+
+def goal_target_key(num_goals: int, index: int) -> str:
+  """The observation key stem (`privileged/<stem>_pos` / `_size`) of goal predicate `index`'s
+  place target: `goal_target` in single-predicate tasks, else `goal<index>_target`.
+
+  Single-predicate tasks keep exactly their old observation set: an extra output changes the
+  compiled step, and MJX's float32 contacts then round differently, which moved the LIBERO-Object
+  expert's episodes (orange juice, states 0-3: 4/4 -> 2/4) although no value changed.
+  """
+  return "goal_target" if num_goals == 1 else f"goal{index}_target"
 
 
 class LiberoTaskEnv(ManipulationEnv):
@@ -75,13 +89,21 @@ class LiberoTaskEnv(ManipulationEnv):
     else:  # `Open <drawer region>` (LIBERO-Goal): the body that carries the site, the drawer
       self._goal_obj = int(scene.mj_model.site_bodyid[scene.sites[goal.args[0]].site_id])
     target = goal.args[1] if len(goal.args) > 1 else goal.args[0]
-    if target in scene.entities:
-      self._goal_target = ("body", scene.entities[target].body_id, np.zeros(3, np.float32))
-    else:
-      site = scene.sites[target]
-      self._goal_target = ("site", site.site_id, np.asarray(site.size, np.float32))
+    self._goal_target = self._target_of(target)
+    # Per-predicate place targets (multi-stage experts): goal i of (On|In <object> <target>).
+    goal = self._problem.goal
+    self._goal_targets = {i: self._target_of(p.args[1]) for i, p in enumerate(goal)
+                          if len(p.args) == 2 and goal_target_key(len(goal), i) != "goal_target"}
     self._fixture_joints = {f: np.array(scene.entities[f].joint_qpos_adr, np.int32)
                             for f in scene.fixture_names if scene.entities[f].joint_qpos_adr}
+
+  def _target_of(self, name: str):
+    """("body" | "site", model id, half-size [3]) of a goal argument: an object or a site."""
+    scene = self._scene
+    if name in scene.entities:
+      return ("body", scene.entities[name].body_id, np.zeros(3, np.float32))
+    site = scene.sites[name]
+    return ("site", site.site_id, np.asarray(site.size, np.float32))
 
   @classmethod
   def default_config(cls) -> ManipulationConfig:
@@ -137,9 +159,11 @@ class LiberoTaskEnv(ManipulationEnv):
       obs[f"privileged/{name}_quat"] = xyzw(data.xquat[b])
     obs["privileged/goal_object_pos"] = data.xpos[self._goal_obj]
     obs["privileged/goal_object_quat"] = xyzw(data.xquat[self._goal_obj])
-    kind, idx, size = self._goal_target
-    obs["privileged/goal_target_pos"] = data.xpos[idx] if kind == "body" else data.site_xpos[idx]
-    obs["privileged/goal_target_size"] = jnp.asarray(size)
+    targets = {"goal_target": self._goal_target}
+    targets.update({f"goal{i}_target": t for i, t in self._goal_targets.items()})
+    for key, (kind, idx, size) in targets.items():
+      obs[f"privileged/{key}_pos"] = data.xpos[idx] if kind == "body" else data.site_xpos[idx]
+      obs[f"privileged/{key}_size"] = jnp.asarray(size)
     for name, adr in self._fixture_joints.items():
       obs[f"privileged/{name}_qpos"] = data.qpos[adr]
     for name, b in self._fixture_bodies.items():

@@ -14,6 +14,9 @@ Layout rules (the `mjx_envs` contracts):
 - every region with `:ranges` on an arena fixture (`main_table`, `floor`) becomes a box site
   `<target>_<region>` like LIBERO's TargetZone: half-size (range_x/2, range_y/2, 0.007), 0.02 m
   above the table body origin (0.005 m below the support surface; the floor uses the same offset);
+- ranges are relative to the arena's workspace offset (`arena.workspace_offset`, LIBERO's table
+  offset: (-0.2, 0) for the study, zero elsewhere), so BDDL files keep LIBERO's numbers;
+  `world_ranges` is the one place that adds it (zone sites, fixture poses, the init sampler);
 - regions without ranges name a site of their target (`wooden_cabinet_1_top_side`), which must
   exist in that object's model.
 
@@ -189,6 +192,24 @@ def _related(problems, models) -> set[frozenset]:
   return out
 
 
+def world_ranges(region, kind: str) -> tuple[float, float, float, float]:
+  """World `(x_min, y_min, x_max, y_max)` of a region's first range: the BDDL numbers plus the
+  arena's workspace offset (module docstring).
+
+  Args:
+    region: a `bddl.Region` with `:ranges`.
+    kind: the arena kind (`PROBLEM_ARENAS[problem.problem]`).
+
+  Raises:
+    ValueError: the region has no ranges (the message names it).
+  """
+  if not region.ranges:
+    raise ValueError(f"region {region.full_name!r} has no :ranges to place anything in")
+  ox, oy = arena.workspace_offset(kind)
+  x0, y0, x1, y1 = region.ranges[0]
+  return x0 + ox, y0 + oy, x1 + ox, y1 + oy
+
+
 def _zone_site(world, name, rng, surface_z):
   x0, y0, x1, y1 = rng
   world.add_site(name=name, type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -200,7 +221,7 @@ def _zone_site(world, name, rng, surface_z):
 def _nominal_pose(problem: ProblemSpec, name: str, surface_z: float):
   """A fixture's nominal pose: the centre of its init region and yaw interval."""
   region = placement_region(problem, name)  # `find_missing` checked there is one
-  x0, y0, x1, y1 = region.ranges[0]
+  x0, y0, x1, y1 = world_ranges(region, PROBLEM_ARENAS[problem.problem])
   yaw = float(np.mean(region.yaw_rotation[0])) if region.yaw_rotation else 0.0
   return (0.5 * (x0 + x1), 0.5 * (y0 + y1), surface_z), yaw
 
@@ -247,7 +268,7 @@ def build_spec(problem: ProblemSpec, stack_from=()) -> tuple[mujoco.MjSpec, dict
   arena_names = {f.name for f in problem.fixtures if f.type in ARENA_FIXTURES}
   for region in problem.regions:
     if region.target in arena_names:  # `find_missing` checked the other sites exist
-      _zone_site(spec.worldbody, region.full_name, region.ranges[0], surface)
+      _zone_site(spec.worldbody, region.full_name, world_ranges(region, kind), surface)
   _prune_pairs(spec, (problem,) + tuple(stack_from), models, kind)
   if not any(n.name == "max_contact_points" for n in spec.numerics):
     spec.add_numeric(name="max_contact_points", data=[MAX_CONTACT_POINTS])

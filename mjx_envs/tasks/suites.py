@@ -83,8 +83,8 @@ SUITES: dict[str, Suite] = {
   ), 300),
   # LIBERO-Long: ten two-step tasks over living-room, kitchen and study scenes (libero.md 1.4);
   # task names keep LIBERO's `<SCENE>_` prefix. Tasks of one scene share a compiled model. The
-  # study file's table ranges are written in the world frame (LIBERO's are relative to the study
-  # table's x offset of -0.2, which `scene` / `init_states` do not apply).
+  # study file keeps LIBERO's table-relative ranges; `scene.world_ranges` adds the study table's
+  # (-0.2, 0) workspace offset.
   "libero_10": Suite("libero_10", (
     "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket",
     "LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket",

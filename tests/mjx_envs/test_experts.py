@@ -3,8 +3,10 @@ jit/vmap consistency, no false success on a broken goal, and clear errors.
 
 Compile budget (2-core CPU): the ten Spatial tasks share one model, so one compiled rollout covers
 two Spatial tasks plus two broken-goal worlds (one batch of ten); each Object task has its own
-model, so one Object task is rolled out (one more compile). The per-task success rates of all 20
-tasks x 50 initial states are measured by `python -m experiments.expert_sweep`, not here.
+model, so one Object task is rolled out (one more compile), plus the alphabet soup states whose
+pinch blows up (a strict xfail until the fix on the grocery side; one more compile). The per-task
+success rates of all 20 tasks x 50 initial states are measured by
+`python -m experiments.expert_sweep`, not here.
 """
 
 import types
@@ -22,6 +24,10 @@ from mjx_envs.tasks import SUITES, init_states, suites
 SPATIAL, OBJECT = "libero_spatial", "libero_object"
 SPATIAL_TASKS = (0, 4)  # between plate and ramekin; in the open top drawer (the hardest reach)
 OBJECT_TASK = 9  # orange juice: a tall carton next to the basket
+# Alphabet soup (a box-shaped can): with pad-contact friction 2, states 0, 4, 6 and 7 shot the can
+# out of the closing fingers at 3.7-6.9 m/s (of states 0-7: 6 blow-ups, one NaN, 2 successes); with
+# pad-contact friction 1 it peaks at 0.8 m/s and all 8 succeed (`robot.panda_params.PAD_FRICTION`).
+PINCH_TASK, PINCH_STATES = 0, (0, 4, 6, 7)
 STATES = (0, 1, 2, 3)
 
 
@@ -31,10 +37,9 @@ def _rows(suite, task_id, idx):
   return table[list(idx)]
 
 
-def _run(env, rows, seed=0):
+def _run(env, rows, seed=0, record=lambda s, a: {"action": a}):
   expert = experts.make_expert(env)
-  fn = rollout.make_rollout(env, expert, max_steps=env.config.episode_length,
-                            record=lambda s, a: {"action": a})
+  fn = rollout.make_rollout(env, expert, max_steps=env.config.episode_length, record=record)
   n = rows.shape[0]
   return expert, fn(jnp.asarray(rows, jnp.float32), jnp.arange(n, dtype=jnp.int32),
                     jax.random.PRNGKey(seed))
@@ -137,13 +142,40 @@ def test_object_expert_succeeds():
   The orange-juice expert is below the sweep's target (33/50 on the CPU, 2026-12-12, on the
   states before their regeneration with converged settling: 3 NaN, 4 never lifted, 9 off target),
   so this only checks that it solves the task, not its rate; the outcome of a world depends on the
-  batch it runs in (MJX float32 contact numerics).
+  batch it runs in and on the compiled step (MJX float32 contact numerics: one more observation
+  output once moved states 0-3 from 4/4 to 2/4, see `libero_env.goal_target_key`).
   """
   task = SUITES[OBJECT].tasks[OBJECT_TASK]
   env = mjx_envs.load(f"{OBJECT}/{task}", render_cameras=())
   _, result = _run(env, _rows(OBJECT, OBJECT_TASK, STATES))
   success = np.asarray(result.success)
   assert success.sum() >= len(STATES) - 1, (success, np.asarray(result.steps))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="pinch blow-up with pad-contact friction 2 under MJX: needs "
+                   "geom priority on the groceries (robot.panda_params.PAD_FRICTION)")
+def test_object_expert_pinches_a_box_can_without_blowing_up():
+  """Regression test of the pinch blow-up: LIBERO-Object alphabet soup on the four initial states
+  whose pinch blew up (`PINCH_STATES`). The can must never move faster than a carry does, nothing
+  may go NaN, and the expert must succeed (one failure in four tolerated: MJX float32 contact
+  numerics make single episodes platform- and batch-dependent). Strict xfail until the groceries'
+  pad contacts use their own friction; then remove the marker."""
+  task = SUITES[OBJECT].tasks[PINCH_TASK]
+  env = mjx_envs.load(f"{OBJECT}/{task}", render_cameras=())
+  name = f"privileged/{experts.task_spec(env).obj}_pos"
+  _, result = _run(env, _rows(OBJECT, PINCH_TASK, PINCH_STATES),
+                   record=lambda s, a: {"obj": s.obs[name]})
+  success, steps = np.asarray(result.success), np.asarray(result.steps)
+  pos = np.asarray(result.records["obj"])  # [T, B, 3]
+  valid = np.arange(pos.shape[0])[:, None] < steps[None]
+  assert np.isfinite(pos[valid]).all()
+  speed = np.linalg.norm(np.diff(pos, axis=0), axis=-1) / 0.05  # [T - 1, B] m/s
+  speed = np.where(valid[1:] & valid[:-1], speed, 0.0)
+  # A held object moves at <= ~0.25 m/s (OSC at 75% action); measured peak without the blow-up
+  # 0.8 m/s (a lift start), with it 3.7-6.9 m/s.
+  assert speed.max() < 2.0, speed.max(axis=0)
+  assert success.sum() >= len(PINCH_STATES) - 1, (success, steps)
 
 
 def test_grasp_candidates_follow_the_object_shape():

@@ -1,5 +1,6 @@
 """Shipped initial states: deterministic, at rest, non-overlapping, inside their regions."""
 
+import dataclasses
 import os
 
 import mujoco
@@ -80,8 +81,9 @@ SPATIAL = [(s, t) for s, t in ALL if s == "libero_spatial"]
 # Default: the two Spatial tasks whose settling used to eject stacks (the bowl in the open top
 # drawer / on the ramekin), one reproduced and one stale Object task, one Goal task; the other
 # eight Spatial tasks are slow-marked (~10 s each on the shared CPU).
+GOAL_STOVE = ("libero_goal", "put_the_bowl_on_the_stove")
 _REGEN = ([pytest.param(*ALL[4], marks=_STALE), pytest.param(*ALL[5], marks=_STALE), ALL[10],
-           pytest.param(*ALL[17], marks=_STALE), ALL[-1]]
+           pytest.param(*ALL[17], marks=_STALE), GOAL_STOVE, ALL[-1]]
           + [pytest.param(*st, marks=[pytest.mark.slow, _STALE]) for st in SPATIAL
              if st not in ALL[4:6]])
 
@@ -134,6 +136,28 @@ def test_sampling_spreads_like_libero():
   # The target bowl lies in its 2 cm x 2 cm region and moves between rows.
   bowl = states[:, scene.entities["akita_black_bowl_1"].qpos_adr:][:, :2]
   assert np.all((bowl[:, 0] > -0.06) & (bowl[:, 0] < -0.04)) and bowl[:, 0].std() > 0.003
+
+
+def test_only_objects_with_a_yaw_range_are_turned():
+  """The sampler draws a yaw only for objects with `ObjectModel.yaw_range` (LIBERO-10's mugs, moka
+  pot and book). No object of the other suites has one, so their sampling draws exactly what it
+  did before yaws existed: the reproduced files above (Object, Goal, referring) show that."""
+  turned = {"porcelain_mug", "white_yellow_mug", "red_coffee_mug", "moka_pot", "black_book"}
+  for suite, task in ALL:
+    scene = suites.scene(suite, task)
+    for name in scene.object_names:
+      model = scene.object_models[name]
+      assert (model.yaw_range is not None) == (model.type_name in turned), (suite, name)
+      assert suite == "libero_10" or model.yaw_range is None, (suite, name)
+  book = suites.scene("libero_10", suites.get_suite("libero_10").tasks[5]).object_models[
+    "black_book_1"]
+  # The world-axis footprint of a turned object: a quarter turn swaps x and y, 45 degrees
+  # covers both; yaw 0 is the object-frame box itself.
+  hx, hy = book.footprint()
+  np.testing.assert_allclose(book.footprint(np.pi / 2), (hy, hx), atol=1e-12)
+  np.testing.assert_allclose(book.footprint(np.pi / 4), ((hx + hy) / np.sqrt(2),) * 2, atol=1e-12)
+  with pytest.raises(ValueError, match="yaw_range"):
+    dataclasses.replace(book, yaw_range=(1.0, 0.0))
 
 
 def test_seeds_differ_per_task():

@@ -25,6 +25,7 @@ from mjx_envs.bddl.__main__ import check_file
 from mjx_envs.objects import make_object, study
 from mjx_envs.robot import panda
 from mjx_envs.tasks import SUITES, init_states, suites
+from mjx_envs.tasks import scene as scene_lib
 from mjx_envs.tasks.predicates import GoalChecker, PhysicsView, joint_kind
 
 L10 = "libero_10"
@@ -208,6 +209,102 @@ def test_shipped_states_regenerate_deterministically():
   np.testing.assert_allclose(again, shipped[:2], atol=1e-9)
 
 
+# ---- workspace offset and object yaw (LIBERO's placement samplers) -----------------------------
+
+STUDY, KITCHEN3 = TASKS[5], TASKS[2]
+
+
+def _zone_centres(scene, problem, d):
+  """{zone site: (world xy of the site, xy centre of its BDDL range)} for the table's regions."""
+  m = scene.mj_model
+  out = {}
+  for r in problem.regions:
+    if r.ranges:
+      x0, y0, x1, y1 = r.ranges[0]
+      out[r.full_name] = (d.site_xpos[m.site(r.full_name).id][:2], ((x0 + x1) / 2, (y0 + y1) / 2))
+  return out
+
+
+def test_region_ranges_are_relative_to_the_workspace_offset():
+  """LIBERO adds the table offset to every table region, in the zone sites and the samplers'
+  `reference_pos`; only the study table is off the origin (-0.2, 0). The study file keeps
+  LIBERO's numbers; its zones, fixtures and objects land 0.2 m towards the robot."""
+  assert arena.workspace_offset("study") == (-0.2, 0.0)
+  assert all(arena.workspace_offset(k) == (0.0, 0.0) for k in ("tabletop", "floor", "living_room"))
+  for task, offset in ((STUDY, (-0.2, 0.0)), (KITCHEN3, (0.0, 0.0))):
+    scene, problem = _scene(task), suites.problem(L10, task)
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    zones = _zone_centres(scene, problem, d)
+    assert len(zones) >= 3, task
+    for site_xy, centre in zones.values():
+      np.testing.assert_allclose(site_xy, np.add(centre, offset), atol=1e-12)
+  scene, problem = _scene(STUDY), suites.problem(L10, STUDY)
+  states = init_states.load(init_states.path_for(L10, STUDY), scene.state_size)
+  # Sampled fixture positions stay exactly inside range + offset (mocap: nothing moves them).
+  x0, y0, x1, y1 = problem.region("study_table_desk_caddy_init_region").ranges[0]
+  caddy = states[:, scene.mj_model.nq:scene.mj_model.nq + 2]
+  assert np.all((caddy >= (x0 - 0.2, y0)) & (caddy <= (x1 - 0.2, y1)))
+  # Objects: sampled inside range + offset, then settled by less than the sampler's 2 cm.
+  for obj in scene.object_names:
+    region = next(p.args[1] for p in problem.init if p.name == "On" and p.args[0] == obj)
+    x0, y0, x1, y1 = problem.region(region).ranges[0]
+    a = scene.entities[obj].qpos_adr
+    xy = states[:, a:a + 2]
+    slack = init_states.MAX_SETTLE_SHIFT
+    lo, hi = (x0 - 0.2 - slack, y0 - slack), (x1 - 0.2 + slack, y1 + slack)
+    assert np.all((xy >= lo) & (xy <= hi)), obj
+  with pytest.raises(ValueError, match="desk_caddy_1_back_contain_region"):
+    scene_lib.world_ranges(problem.region("desk_caddy_1_back_contain_region"), "study")
+
+
+# World direction [rad] of each stand-in's asymmetric part in LIBERO's initial states, and that
+# part's direction in the stand-in's frame (`mjx_envs.objects.kitchenware`: derived from LIBERO's
+# asset collision boxes and the yaw its sampler gives each object class).
+HANDLES = {"porcelain_mug": (np.pi / 2, 0.0), "white_yellow_mug": (-np.pi / 2, 0.0),
+           "red_coffee_mug": (-np.pi / 2, 0.0), "moka_pot": (-np.pi / 2, np.pi)}
+BOOK_YAW = (-0.75 * np.pi, -0.5 * np.pi)  # LIBERO's BlackBook rotation (-pi/2, -pi/4) about "x"
+# Settling turns a resting object by < 0.05 degrees (measured); 2 degrees still tells facings apart.
+YAW_TOL = np.radians(2.0)
+
+
+def _yaw_tilt(quat):
+  mat = np.zeros(9)
+  mujoco.mju_quat2Mat(mat, np.asarray(quat, np.float64))
+  r = mat.reshape(3, 3)
+  return np.arctan2(r[1, 0], r[0, 0]), np.arccos(np.clip(r[2, 2], -1.0, 1.0))
+
+
+def _wrap(a):
+  return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_shipped_states_face_objects_as_libero_does():
+  """Every LIBERO-10 object stands upright; mug and moka-pot handles point where LIBERO's do, the
+  book's yaw is spread over LIBERO's interval, everything else keeps yaw 0."""
+  book = []
+  for task in TASKS:
+    scene = _scene(task)
+    states = init_states.load(init_states.path_for(L10, task), scene.state_size)
+    for obj in scene.object_names:
+      a = scene.entities[obj].qpos_adr
+      kind = scene.object_models[obj].type_name
+      yaw, tilt = np.array([_yaw_tilt(q) for q in states[:, a + 3:a + 7]]).T
+      assert tilt.max() < YAW_TOL, (task, obj, np.degrees(tilt.max()))
+      if kind in HANDLES:
+        world, local = HANDLES[kind]
+        err = np.abs(_wrap(yaw + local - world))
+      elif kind == "black_book":
+        book.append(yaw)
+        err = np.maximum(BOOK_YAW[0] - yaw, yaw - BOOK_YAW[1]).clip(0.0)
+      else:
+        err = np.abs(_wrap(yaw))
+      assert err.max() < YAW_TOL, (task, obj, np.degrees(err.max()))
+  # 50 uniform draws over 45 degrees: their range is under 20 degrees with probability ~1e-9.
+  assert np.ptp(np.concatenate(book)) > np.radians(20.0)
+
+
 # ---- hand-built goal states --------------------------------------------------------------------
 
 
@@ -219,11 +316,6 @@ def _drop_height(scene, d, x, y, top, exclude_body):
                        None, 1, exclude_body, geomid)
   assert dist >= 0, (x, y, top)
   return top - dist
-
-
-# Movers that go in upright: (orientation wxyz, resulting half-height). The book stands on its
-# long edge (a quarter turn about y) in the caddy's 4 cm back slot.
-UPRIGHT = {"black_book_1": ((np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0), study.BOOK_HALF[0])}
 
 
 def _goal_state(scene, problem, row, skip=None):
@@ -274,10 +366,8 @@ def _goal_state(scene, problem, row, skip=None):
       # slab lie above their regions); `On`: from 0.15 m above the site (under the gripper).
       top = centre[2] + (site.size[2] - 0.02 if p.name == "In" else 0.15)
       z = _drop_height(scene, d, xy[0], xy[1], top, e.body_id) - model.bottom_z + 0.002
-      if mover in UPRIGHT:  # stood on its edge to fit the slot
-        z += model.bottom_z + UPRIGHT[mover][1]
-    quat = UPRIGHT[mover][0] if mover in UPRIGHT else (1.0, 0.0, 0.0, 0.0)
-    d.qpos[e.qpos_adr:e.qpos_adr + 7] = [xy[0], xy[1], z, *quat]
+    # Yaw 0: the upright book's thickness along x fits the caddy's back slot (turned by pi).
+    d.qpos[e.qpos_adr:e.qpos_adr + 7] = [xy[0], xy[1], z, 1.0, 0.0, 0.0, 0.0]
     d.qvel[:] = 0.0
     mujoco.mj_forward(m, d)
   _hold_robot_and_step(scene, d, SETTLE_SUBSTEPS)
@@ -303,6 +393,30 @@ def test_goal_holds_on_a_hand_built_goal_state_and_needs_every_conjunct(task):
     partial = np.asarray(goal.each(PhysicsView.from_mujoco(_goal_state(scene, problem, row, k))))
     assert not partial[k] and partial[np.arange(len(partial)) != k].all(), (task, k, partial)
     assert not bool(goal.check_view(PhysicsView.from_mujoco(_goal_state(scene, problem, row, k))))
+
+
+def test_a_book_lying_across_the_back_slot_is_not_in_it():
+  """`In` reads the book's origin (its bottom). Held or lying across the slot's walls, the origin
+  is 1-3 mm under the rim (measured in expert rollouts), which must not count: the caddy's regions
+  stop 3 cm under the rim. Standing on the slot's floor it does count. Geometry only (no physics):
+  the predicate on the two origin heights, at the slot's centre."""
+  scene, problem = _scene(STUDY), suites.problem(L10, STUDY)
+  m = scene.mj_model
+  row = init_states.load(init_states.path_for(L10, STUDY), scene.state_size)[0]
+  d = mujoco.MjData(m)
+  init_states.apply_row(scene, row, d)
+  caddy = scene.entities["desk_caddy_1"]
+  cw, cz = d.mocap_quat[caddy.mocap_id][0], d.mocap_quat[caddy.mocap_id][3]
+  yaw = 2 * np.arctan2(cz, cw) + np.pi / 2  # the book's width across the slot
+  e = scene.entities["black_book_1"]
+  x, y = d.site_xpos[scene.sites["desk_caddy_1_back_contain_region"].site_id][:2]
+  base = d.mocap_pos[caddy.mocap_id][2]
+  goal = GoalChecker(scene, problem.goal)
+  rim = base + study.CADDY_WALL_HEIGHT
+  for z, inside in ((rim - 0.003, False), (rim - 0.0005, False), (base + 0.012, True)):
+    d.qpos[e.qpos_adr:e.qpos_adr + 7] = [x, y, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    mujoco.mj_forward(m, d)
+    assert bool(goal.check_view(PhysicsView.from_mujoco(d))) == inside, (z - base, inside)
 
 
 # ---- one batched MJX rollout ---------------------------------------------------------------
