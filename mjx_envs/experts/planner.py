@@ -160,12 +160,7 @@ def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any):
   stages = plan_stages(base.problem, base.scene)
   if len(stages) == 1 and stages[0].kind == "pick_place" and len(base.problem.goal) == 1:
     return scripted.make_expert(env, config, **overrides)
-  config = dataclasses.replace(config or ExpertConfig(), **overrides)
-  osc = getattr(getattr(base, "config", None), "osc", None)
-  if osc is not None and (abs(osc.max_dpos - config.max_dpos) > 1e-9
-                          or abs(osc.max_drot - config.max_drot) > 1e-9):
-    raise ValueError(f"env OSC scale ({osc.max_dpos} m, {osc.max_drot} rad) differs from the "
-                     f"expert's ({config.max_dpos} m, {config.max_drot} rad)")
+  base, config = scripted.expert_config_for(env, config, **overrides)
   skills = tuple(build_skill(base, s, config) for s in stages)
   moved = [s.target for s in stages if s.kind in ("pick_place", "push")]
   names = tuple(f"{s.kind}:{s.target}" for s in stages)

@@ -412,6 +412,16 @@ def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any) 
     ValueError: a goal the expert cannot do (see `task_spec`), or an env config whose OSC action
       scale differs from the expert's.
   """
+  base, config = expert_config_for(env, config, **overrides)
+  return ScriptedExpert(task_spec(base), config)
+
+
+def expert_config_for(env: Any, config: ExpertConfig | None = None, **overrides: Any):
+  """(the unwrapped env, `config` with `overrides`), checked against the env's OSC action scale.
+
+  Raises:
+    ValueError: the env's OSC action scale differs from the expert's.
+  """
   config = dataclasses.replace(config or ExpertConfig(), **overrides)
   base = getattr(env, "unwrapped", env)
   osc = getattr(getattr(base, "config", None), "osc", None)
@@ -419,4 +429,4 @@ def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any) 
                           or abs(osc.max_drot - config.max_drot) > 1e-9):
     raise ValueError(f"env OSC scale ({osc.max_dpos} m, {osc.max_drot} rad) differs from the "
                      f"expert's ({config.max_dpos} m, {config.max_drot} rad)")
-  return ScriptedExpert(task_spec(base), config)
+  return base, config
