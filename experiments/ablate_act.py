@@ -30,7 +30,6 @@ from mjx_envs import evaluation as _mjx_evaluation
 
 _mjx_evaluation.configure_cpu_xla_flags()  # before JAX initialises its backend (MJX on CPU)
 
-from d4m_jax import video_files  # noqa: E402
 from experiments import act_policy, evaluate, runtime, train_action  # noqa: E402
 
 SOURCES = ("none", "oracle", "world_model")
@@ -89,9 +88,7 @@ def run(config, root: str, sources=SOURCES, log_fn=print, json_path: str = "") -
   table = format_table(rows)
   log_fn("\n" + table)
   report = {"rows": rows, "table": table}
-  video_files.write_json(os.path.join(root, "ablation.json"), report)
-  if json_path:
-    video_files.write_json(json_path, report)
+  runtime.write_report(report, os.path.join(root, "ablation.json"), json_path)
   return report
 
 

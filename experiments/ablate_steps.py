@@ -38,9 +38,7 @@ def run(config, workdir: str, steps=(1, 5, 10, 20, 35), log_fn=None, json_path: 
   out = os.path.join(workdir, "ablate_steps")
   report = {"rows": rows, "png": distill.video_files.write_png(os.path.join(out, "steps.png"),
                                                                 plot_rows(rows))}
-  distill.video_files.write_json(os.path.join(out, "table.json"), report)
-  if json_path:
-    distill.video_files.write_json(json_path, report)
+  distill.runtime.write_report(report, os.path.join(out, "table.json"), json_path)
   log("\n" + distill.format_table(rows))
   return report
 

@@ -356,9 +356,7 @@ def run(config, workdir: str, log_fn=None, json_path: str = "") -> dict:
     "device": f"{jax.devices()[0].device_kind} x {jax.device_count()}",
   }
   report["videos"] = save_videos(results, videos, config)
-  video_files.write_json(os.path.join(results, "table.json"), report)
-  if json_path:
-    video_files.write_json(json_path, report)
+  runtime.write_report(report, os.path.join(results, "table.json"), json_path)
   log("\n" + format_table(rows))
   log("stage seconds (wall / cpu): " + ", ".join(
     f"{k} {clock.wall[k]:.1f} / {clock.cpu[k]:.1f}" for k in clock.wall))

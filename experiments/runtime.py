@@ -6,7 +6,7 @@ import os
 import jax
 from absl import logging
 
-from d4m_jax import distributed
+from d4m_jax import distributed, video_files
 
 
 def setup() -> distributed.ProcessLayout:
@@ -33,3 +33,11 @@ def run_workdir(flag_value: str | None, name: str) -> str:
     "runs", name, datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
   print(f"workdir {os.path.abspath(workdir)}", flush=True)
   return workdir
+
+
+def write_report(report: dict, path: str, json_path: str = "") -> None:
+  """Writes a run's JSON report into its run directory (`path`) and, with `--json`, also to
+  `json_path`; both atomically (a crashed write never leaves half a file)."""
+  video_files.write_json(path, report)
+  if json_path:
+    video_files.write_json(json_path, report)

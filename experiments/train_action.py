@@ -33,7 +33,6 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from d4m_jax import sharding as shd  # noqa: E402
-from d4m_jax import video_files  # noqa: E402
 from d4m_jax.act import config as act_config  # noqa: E402
 from d4m_jax.act import dataset as act_data  # noqa: E402
 from d4m_jax.act import imagination  # noqa: E402
@@ -254,9 +253,7 @@ def run(config, workdir: str, log_fn=None, json_path: str = "") -> dict:
               "suites": {k: v["success_rate"] for k, v in out["suites"].items()},
               "wall_time_s": out["wall_time_s"]},
             "device": f"{jax.devices()[0].device_kind} x {jax.device_count()}"}
-  video_files.write_json(os.path.join(workdir, "report.json"), report)
-  if json_path:
-    video_files.write_json(json_path, report)
+  runtime.write_report(report, os.path.join(workdir, "report.json"), json_path)
   return report
 
 

@@ -185,6 +185,12 @@ class ObjectModel:
       samplers produce (see `mjx_envs.tasks.init_states`), for stand-ins whose facing matters (a
       mug's handle). None: placed at yaw 0 without a draw, which keeps the shipped states of the
       suites whose objects have none (LIBERO-Spatial/-Object/-Goal, referring) as they are.
+    contact_priority: MuJoCo geom `priority` of every collision geom. In a contact of geoms with
+      unequal priorities the higher one's friction, solref and solimp govern (instead of the
+      pair's maximum / mix). The groceries and the basket take 1 so that their own friction, not
+      the finger pads' 2 (`robot.panda_params.PAD_FRICTION`), governs a pinch: with friction 2,
+      LIBERO's elliptic cones and impratio 20, MJX-JAX's float32 Newton step injects energy into a
+      pinched 0.1 kg box and flings it.
   """
 
   type_name: str
@@ -198,6 +204,7 @@ class ObjectModel:
   bottom_z: float = 0.0
   top_z: float = 0.0
   yaw_range: tuple[float, float] | None = None
+  contact_priority: int = 0
 
   def __post_init__(self):
     if self.yaw_range is not None and (not self.movable or self.yaw_range[0] > self.yaw_range[1]):
@@ -319,6 +326,7 @@ class ObjectModel:
       mg.friction = list(FRICTION)
       mg.solref = list(SOLREF)
       mg.solimp = list(SOLIMP)
+      mg.priority = self.contact_priority
       # Render-only geoms and fixture geoms carry no mass (fixtures are mocap or explicit).
       mg.density = density if g.collide else 0.0
 

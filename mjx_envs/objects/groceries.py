@@ -23,6 +23,10 @@ import math
 from mjx_envs.objects.base import HOPE_DENSITY, HOPE_MIN_MASS, Geom, ObjectModel, Site, box
 # Rotates a cylinder's axis from z to y.
 _ALONG_Y = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)
+# Geom priority of the groceries and the basket: their friction (0.95), not the pads' 2, governs a
+# pinch (`ObjectModel.contact_priority`). Measured on the CPU, LIBERO-Object alphabet soup states
+# 0-7: 2/8 successes with the can flung at up to 6.9 m/s, 8/8 with the priority.
+PINCH_PRIORITY = 1
 
 
 def _mass(geoms) -> float:
@@ -49,6 +53,7 @@ def _can(type_name: str, name: str, radius: float, half_len: float, label, lid) 
     box((radius - 0.003, half_len, radius - 0.001), (0, 0, 0), label, visible=False),
   )
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(radius, half_len), bottom_z=-(radius - 0.001),
                      top_z=radius)
 
@@ -60,6 +65,7 @@ def _flat_box(type_name: str, name: str, half, rgba, band) -> ObjectModel:
     box((half[0] * 0.7, half[1] * 0.6, 0.0004), (0, 0, half[2] + 0.0004), band, collide=False),
   )
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(half[0], half[1]), bottom_z=-half[2], top_z=half[2])
 
 
@@ -80,6 +86,7 @@ def _bottle_lying(type_name: str, name: str, body_half, neck_half, rgba,
     box((neck_half[0], neck_half[2], neck_half[1]), (0, yn, 0), neck_rgba, layer="body"),
   )
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(body_half[0], total), bottom_z=-body_half[1],
                      top_z=body_half[1])
 
@@ -100,6 +107,7 @@ def _bottle_upright(type_name: str, name: str, body_half, neck_half, rgba,
     box(neck_half, (0, 0, zn), neck_rgba, layer="body"),
   )
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(body_half[0], body_half[1]), bottom_z=-total, top_z=total)
 
 
@@ -114,6 +122,7 @@ def _carton(type_name: str, name: str, half, rgba, cap) -> ObjectModel:
     box((half[0] * 0.9, half[1] * 0.45, 0.006), (0, 0, half[2] + 0.006), cap, collide=False),
   )
   return ObjectModel(type_name, name, movable=True, geoms=geoms, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(half[0], half[1]), bottom_z=-half[2], top_z=half[2] + 0.012)
 
 
@@ -186,4 +195,5 @@ def basket(name: str) -> ObjectModel:
   )
   sites = (Site("contain_region", (0, 0, 0.07185), (0.06108, 0.06108, 0.06949)),)
   return ObjectModel("basket", name, movable=True, geoms=geoms, sites=sites, mass=_mass(geoms),
+                     contact_priority=PINCH_PRIORITY,
                      radius=math.hypot(wx, wy), bottom_z=0.0, top_z=2 * h)

@@ -103,9 +103,9 @@ GRIP_SITE_Z = 0.097  # grip site above the gripper base (the hand frame)
 # a constructed pinch): LIBERO-Object alphabet soup states 0-7 shot the can out of the closing
 # fingers at up to 6.9 m/s in 6 of 8 episodes (2 succeeded). With pad-contact friction 1, or with
 # impratio 1, the same 8 peak at 0.8 m/s and all succeed. Friction 1 on the pads themselves costs
-# the Spatial bowl rim grasps (5 of 8 test episodes instead of 8), so the fix belongs on the
-# grocery side: geom priority on the groceries makes their own friction (0.95) govern their pad
-# contacts.
+# the Spatial bowl rim grasps (5 of 8 test episodes instead of 8), so the fix is on the grocery
+# side: geom priority on the groceries and the basket (`objects.groceries.PINCH_PRIORITY`) makes
+# their own friction (0.95) govern their pad contacts (the same 8 episodes: 8 successes).
 PAD_FRICTION = (2.0, 0.05, 1e-4)
 
 # [RS] LIBERO's nominal joints (`mounted_panda.py`); the OSC nullspace term pulls toward these.
