@@ -256,12 +256,15 @@ def run(args) -> str:
     if time.perf_counter() - start > args.budget_s:
       rows.append((part, "-", "skipped (--budget_s)"))
       continue
-    t0 = time.perf_counter()
+    t0, n_before = time.perf_counter(), len(rows)
     try:
       rows += fns[part](args)
     except Exception as e:  # noqa: BLE001 - one failing part must not lose the others
       oom = "RESOURCE_EXHAUSTED" in str(e)
       rows.append((part, "-", ("OOM: " if oom else "error: ") + str(e).splitlines()[0][:160]))
+    # Each part's rows as they come: a run killed by a time limit still shows what it measured.
+    for row in rows[n_before:]:
+      print("| " + " | ".join(row) + " |", flush=True)
     print(f"part {part}: {time.perf_counter() - t0:.1f} s", flush=True)
     jax.clear_caches()
   report = markdown(device, rows, args.smoke)

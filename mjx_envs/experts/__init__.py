@@ -20,6 +20,11 @@ Modules:
   skills.py    `MoveSkill`: a batched move sequence with a goal check (the multi-stage skills)
   articulated.py  drawer open / close and knob turn skills on fixture joints
   push.py      pushing an object too wide to grasp (a plate) into a table region
+  door.py      swinging a fixture's hinged door shut (the microwave)
+  transit.py   up and over what the previous stage left the hand next to
+  reorient.py  turning a held object onto a narrow slot's axis (the book into the caddy)
+  shared_region.py  two objects placed on the two sides of one region (the basket, the stove)
+  place_grasp.py    a grasp chosen for the place too, into what a drawer or door shuts
   sequence.py  `SequenceExpert`: skills one after the other, per world
   planner.py   `plan_stages(problem, scene)` and `make_expert(env)` for any task
 """

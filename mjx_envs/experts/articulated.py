@@ -17,7 +17,9 @@ sits `HANDLE_PINCH_ABOVE` above the bar so the vertical palm clears the table an
 it; the lower pad reaches the bar first and the pinch ends off-centre, which a rigid bar on a slide
 does not mind. It then pulls along the slide a little ahead of the handle (the drawer's damping,
 50 N s/m, sets the pull force: leading by `PULL_LEAD` bounds it below what the pinch holds), lets
-go and backs away. Closing pushes the handle's face with closed fingers in the same pose.
+go and backs away. Closing pushes the handle's face with closed fingers in the same pose; a handle
+lower than `LOW_HANDLE` above the fixture's base (LIBERO-10's bottom drawer, 4 cm above the table,
+where that pose's palm would be in the table) is pushed by the pads of a downward hand instead.
 
 Knob (hinge about the fixture's z; on at q >= 0.5): a downward pinch across the bar's narrow axis
 at the bar's centre (on the hinge axis), then the wrist turns about the vertical through the grip
@@ -43,6 +45,13 @@ HANDLE_STANDOFF = 0.10  # pre-grasp distance in front of the handle, along the p
 PULL_LEAD = 0.04  # pull target this far ahead of the grasped handle [m]
 PULL_PAST = 0.01  # pull until this far past LIBERO's open threshold (the slide stops at -0.16)
 BACK_OFF = 0.08  # after letting go, back away along the pull and up by half of it [m]
+# A handle this low above the fixture's base [m] is closed by a downward hand: the horizontal hand's
+# palm capsule reaches 12.6 cm below its grip site (half its 20 cm length plus its radius).
+LOW_HANDLE = 0.15
+PAD_RADIUS = 0.004  # finger pad capsule radius: pads touch a face this far from the grip site [m]
+LOW_STANDOFF = 0.05  # downward close: pre-push distance in front of the bar [m]
+LOW_ABOVE = 0.10  # ... approached from this far above the bar [m]
+LOW_TILT = 0.6  # ... with the tool axis leaning this far away from the cabinet [rad]
 KNOB_ABOVE = 0.08  # pre-grasp height above the knob bar [m]
 KNOB_TURN = 0.9  # wrist turn after the pinch [rad]; the knob needs 0.5 (plus slip)
 KNOB_PAST = 0.2  # stop turning this far past the threshold [rad]
@@ -110,12 +119,14 @@ def joint_part(scene, fixture: str, joint: str) -> JointPart:
     part_rot=(rot0.T @ d.geom_xmat[g].reshape(3, 3)).astype(np.float32))
 
 
-def _frame(obs, fixture):
+def fixture_frame(obs, fixture):
+  """(position [3], rotation [3, 3]) of a mocap fixture, world, from its privileged pose."""
   return (obs[f"privileged/{fixture}_pos"],
           grasps.quat_xyzw_to_mat(obs[f"privileged/{fixture}_quat"]))
 
 
 def joint_q(obs, jp: JointPart):
+  """The joint's live qpos (a scalar) from `privileged/<fixture>_qpos`."""
   return obs[f"privileged/{jp.fixture}_qpos"][jp.index]
 
 
@@ -124,7 +135,7 @@ def joint_q(obs, jp: JointPart):
 
 def _handle(obs, jp: JointPart):
   """(handle centre [3], unit opening direction [3], world): follows the fixture and the slide."""
-  pos, rot = _frame(obs, jp.fixture)
+  pos, rot = fixture_frame(obs, jp.fixture)
   axis = rot @ jnp.asarray(jp.axis)
   return pos + rot @ jnp.asarray(jp.part) + axis * joint_q(obs, jp), -axis
 
@@ -210,6 +221,8 @@ def drawer_skill(scene, site: str, opening: bool = True,
       Move("release", hold, OPEN, min_steps=8, max_steps=8, speed=0.2),
       Move("back_off", back_off, OPEN, 0.02, 0.2, max_steps=40),
     )
+  elif float(jp.part[2]) < LOW_HANDLE:
+    return _close_low_drawer(site, jp, front, config)
   else:
     success = lambda obs: joint_q(obs, jp) > closed_above
 
@@ -225,6 +238,53 @@ def drawer_skill(scene, site: str, opening: bool = True,
     )
   name = "open" if opening else "close"
   return MoveSkill(f"{name}:{site}", moves, success, aux=aux, prepare=prepare, config=config)
+
+
+def _close_low_drawer(site: str, jp: JointPart, front: float, config: ExpertConfig) -> MoveSkill:
+  """Closes a drawer whose handle is too low for the horizontal hand (LIBERO-10's bottom drawer,
+  4 cm above the table): the hand points down, fingers closed and along the bar, and pushes the
+  bar's face with the pads; the palm capsule, 3.9 cm above the pads, stays above the table.
+
+  Upright, the palm capsule (radius 2.6 cm, 6.5 cm up the tool axis) would reach 2.2 cm further
+  towards the cabinet than the pads and meet the handle above (the middle drawer's, 7 cm higher
+  and, once the drawer is shut, as far out as the pushed bar), which stopped the push at q =
+  -0.009, short of LIBERO's Close (q > 0). Leaning the tool axis `LOW_TILT` away from the cabinet
+  moves the capsule 3.7 cm back: 1.5 cm clear of the upper handle."""
+  closed_above = predicates.OPEN_CLOSE["drawer"][1]
+  up = jnp.array([0.0, 0.0, 1.0])
+  horizontal = [i for i in range(3) if abs(float(jp.part_rot[2, i])) < 1e-3]
+  along = jp.part_rot[:, max(horizontal, key=lambda i: jp.half[i])]  # the bar's long axis
+  along_angle = math.atan2(float(along[1]), float(along[0]))
+  face = front + PAD_RADIUS  # grip site from the bar's centre when the pads touch its face
+
+  def hand(obs):  # down, fingers along the bar, the tool axis leaning away from the cabinet
+    rot = fixture_frame(obs, jp.fixture)[1]
+    yaw = jnp.arctan2(rot[1, 0], rot[0, 0]) + along_angle
+    lean = jnp.cross(up, _handle(obs, jp)[1])  # about z x u: the flange tips towards +u
+    return poses.quat_mul(_axis_angle(lean, jnp.float32(LOW_TILT)),
+                          poses.down_quat(grasps.hand_yaw_for_axis(yaw)))
+
+  def at(offset_u, offset_z):
+    def target(obs, carry):
+      del carry
+      h, u = _handle(obs, jp)
+      return h + offset_u * u + offset_z * up, hand(obs)
+    return target
+
+  def back_off(obs, carry):
+    u = _handle(obs, jp)[1]
+    return carry.entry_pos + BACK_OFF * u + BACK_OFF * up, carry.entry_quat
+
+  moves = (
+    Move("above", at(face + LOW_STANDOFF, LOW_ABOVE), CLOSE, 0.015, 0.1, max_steps=150),
+    Move("descend", at(face + LOW_STANDOFF, 0.0), CLOSE, 0.01, 0.08, max_steps=60, speed=0.5),
+    # The target tracks the live handle 2 cm behind its face: the pads keep pressing as it slides.
+    Move("push", at(face - 0.02, 0.0), CLOSE, max_steps=120, speed=0.4, precise=False,
+         until=lambda obs: joint_q(obs, jp) > closed_above + 0.002),
+    Move("back_off", back_off, CLOSE, 0.02, 0.2, max_steps=40),
+  )
+  return MoveSkill(f"close:{site}", moves, lambda obs: joint_q(obs, jp) > closed_above,
+                   config=config)
 
 
 # ---- knobs ---------------------------------------------------------------------------------------
@@ -255,7 +315,7 @@ def knob_skill(scene, fixture: str, turn_on: bool = True,
   up = jnp.array([0.0, 0.0, 1.0])
 
   def bar(obs):
-    pos, rot = _frame(obs, fixture)
+    pos, rot = fixture_frame(obs, fixture)
     fixture_yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
     angle = fixture_yaw + narrow_angle + joint_q(obs, jp) * jp.axis[2]
     return pos + rot @ jnp.asarray(jp.part), angle

@@ -15,7 +15,10 @@ close along (the Panda's pads sit +-~4 cm from the grip site along the hand's y 
 - "box" (cans, cartons, flat boxes, bottles): the highest collision box (a bottle's neck, else the
   body) is pinched across one of its two horizontal axes, at a height that keeps the palm above the
   object's top and the pads above the support. An axis wider than the hand opens is not a
-  candidate.
+  candidate. A round neck that rises above every box (LIBERO-Goal's wine bottle: a capsule up to
+  15.8 cm on a 7.2 cm body) is pinched instead, near its top, across `NECK_AXES` directions: a
+  palm coming down onto the body landed on the neck and knocked the bottle over (tasks 2 and 9,
+  measured). Such a `pendulum` grasp swings about the finger axis.
 
 LIBERO-10's objects fall into these two kinds: the mugs are rims (their hidden "grip" boxes,
 `objects.kitchenware`), the moka pot is a box pinched across its upper chamber (5.4 cm), and the
@@ -75,6 +78,9 @@ class GraspSet:
     bottom_z: lowest point of the object's collision geometry above its origin [m].
     top_z: highest point of it [m].
     radius: horizontal radius of the object [m] (its `ObjectModel.radius`).
+    pendulum: True for a neck pinch: the object hangs from two point contacts and swings freely
+      about the finger axis, so the carry should run along the fingers
+      (`obstacles.score_grasps(..., toward=...)`).
   """
 
   kind: str
@@ -86,6 +92,7 @@ class GraspSet:
   bottom_z: float
   top_z: float
   radius: float
+  pendulum: bool = False
 
 
 def _quat_mat(q) -> np.ndarray:
@@ -132,6 +139,39 @@ def _angle_gap(a: float, b: float) -> float:
   return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
+# A round neck is pinched across one of this many evenly spaced directions (half a turn covers
+# them all: the gripper is symmetric), so `obstacles.score_grasps` can pick the freest one with
+# the least wrist rotation.
+NECK_AXES = 4
+
+
+def _neck_grasp(model: ObjectModel, colliding, extents, bottom: float, top: float):
+  """The neck pinch of a bottle, or None: when the highest collision geom is an upright capsule
+  or cylinder that rises above every box (the wine bottle's neck, 0.074-0.158 m above its 0.072 m
+  body), the palm coming down onto the body would land on the neck, knock the bottle over and
+  leave the pads above the body. The neck is pinched near its top instead, the palm
+  `PALM_CLEARANCE` above it (1 mm, so that the neck's top meets the palm as soon as the bottle
+  swings, measured no better: LIBERO-Goal tasks 2 / 9, states 0-3, 1/4 and 0/4 against 1/4 and
+  1/4 with 9 mm)."""
+  rounds = [(g, e) for g, e in zip(colliding, extents) if g.type in ("capsule", "cylinder")
+            and abs(_quat_mat(g.quat)[2, 2]) > 0.999]
+  if not rounds:
+    return None
+  g, (g_bottom, g_top) = max(rounds, key=lambda ge: ge[1][1])
+  box_top = max((e[1] for gg, e in zip(colliding, extents) if gg.type == "box"), default=-1.0)
+  if g_top <= box_top or 2 * g.size[0] > MAX_GRASP_WIDTH:
+    return None
+  # Palm just above the neck's top, pads on the straight part (the capsule's end caps are rounded).
+  z = g_top - PALM_ABOVE_SITE + PALM_CLEARANCE
+  z = min(z, g_top - (g.size[0] if g.type == "capsule" else 0.0) - PAD_HALF_HEIGHT)
+  z = max(z, g_bottom + PAD_HALF_HEIGHT)
+  k = np.arange(NECK_AXES)
+  points = np.tile(np.array([[g.pos[0], g.pos[1], z]], np.float32), (NECK_AXES, 1))
+  return GraspSet("box", points, (k * math.pi / NECK_AXES).astype(np.float32),
+                  np.zeros(NECK_AXES, np.float32), np.full(NECK_AXES, g.size[0], np.float32),
+                  False, bottom, top, model.radius, pendulum=True)
+
+
 def grasp_set(model: ObjectModel) -> GraspSet:
   """The grasp candidates of a movable object (see the module docstring).
 
@@ -169,6 +209,9 @@ def grasp_set(model: ObjectModel) -> GraspSet:
     return GraspSet("rim", np.asarray(points, np.float32), np.asarray(axes, np.float32),
                     np.asarray(tilts, np.float32), np.asarray(widths, np.float32), True, bottom,
                     top, model.radius)
+  neck = _neck_grasp(model, colliding, extents, bottom, top)
+  if neck is not None:
+    return neck
   boxes = [(g, e) for g, e in zip(colliding, extents) if g.type == "box"]
   if not boxes:
     raise ValueError(f"{model.name} ({model.type_name}): no rim capsule or box to grasp")

@@ -163,7 +163,8 @@ def segment_distance(a: jax.Array, b: jax.Array, obstacles: jax.Array, samples: 
 def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
                  obj_pos: jax.Array, obstacles: jax.Array, yaw_now: jax.Array,
                  shoulder: jax.Array, yaw_weight: float = 0.01, clearance_cap: float = 0.03,
-                 reach_comfort: float = 0.70, reach_weight: float = 1.0) -> jax.Array:
+                 reach_comfort: float = 0.70, reach_weight: float = 1.0,
+                 toward: jax.Array | None = None, swing_weight: float = 0.03) -> jax.Array:
   """Scores grasp candidates: clearance of pads and palm from obstacles, minus wrist rotation
   and minus over-reach.
 
@@ -186,6 +187,11 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
     clearance_cap: clearance above which a candidate counts as free [m].
     reach_comfort: shoulder-to-flange distance up to which reach costs nothing [m].
     reach_weight: score lost per metre of reach beyond `reach_comfort`.
+    toward: optional [2] xy the object is carried to. For a `pendulum` grasp (a bottle pinched at
+      its neck swings freely about the finger axis) candidates lose `swing_weight` times the
+      sine of the angle between their fingers and the carry direction: accelerations along the
+      fingers press the bottle into a pad instead of swinging it. Ignored for other grasps.
+    swing_weight: see `toward` [m].
 
   Returns:
     [K] scores (higher is better); clearances are capped, so among free candidates the smallest
@@ -219,4 +225,9 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
   flange = points + grasps.FLANGE_ABOVE_SITE * grasps.tool_up(axis_angles, jnp.asarray(gs.tilts))
   reach = jnp.linalg.norm(flange - shoulder, axis=-1)
   over = jnp.maximum(reach - reach_comfort, 0.0)
-  return jnp.minimum(clear, clearance_cap) - yaw_weight * turn - reach_weight * over
+  score = jnp.minimum(clear, clearance_cap) - yaw_weight * turn - reach_weight * over
+  if toward is not None and gs.pendulum:
+    d = jnp.asarray(toward)[:2] - obj_pos[:2]
+    d = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)
+    score = score - swing_weight * jnp.abs(u[:, 0] * d[1] - u[:, 1] * d[0])
+  return score

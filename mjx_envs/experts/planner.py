@@ -6,7 +6,8 @@
   expert = make_expert(env)    # ScriptedExpert for one pick-and-place, else a SequenceExpert
 
 Rules (one stage per goal predicate, in goal order, plus what the scene requires first):
-- `Open` / `Close` of a drawer region or a fixture -> "open" / "close"; `Turnon` / `Turnoff` of a
+- `Open` / `Close` of a drawer region or a fixture -> "open" / "close" (`articulated.drawer_skill`
+  for a drawer region, `door.door_skill` for a fixture's hinged door); `Turnon` / `Turnoff` of a
   fixture -> "turn_on" / "turn_off". A predicate the problem's `:init` already states (LIBERO-10's
   stove that starts on) gets no stage.
 - `On` / `In` (object, target): "pick_place" when the object can be grasped
@@ -16,6 +17,12 @@ Rules (one stage per goal predicate, in goal order, plus what the scene requires
   LIBERO-Goal's "open the top drawer and put the bowl inside" has only `In` as its goal.
 - "close" of a drawer / fixture comes after every place into it, whatever the goal's order
   (LIBERO-10 writes `Close` before `In` for "put the bowl in the drawer and close it").
+
+`make_expert` sends two places into one region site to its two sides (`shared_region`: both
+groceries in the basket, both moka pots on the stove), and an `In` place into a slot narrower than
+the object's length to `reorient.slot_place_skill`, which turns it in the hand (the book). A
+pick-and-place into what a drawer or door shuts chooses its grasp for the place too
+(`place_grasp.PlaceAwareGrasp`).
 """
 
 from __future__ import annotations
@@ -23,7 +30,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from mjx_envs.experts import articulated, grasps, push, scripted
+from mjx_envs.experts import (articulated, door, grasps, place_grasp, push, reorient, scripted,
+                              shared_region, transit)
 from mjx_envs.experts.config import ExpertConfig
 from mjx_envs.experts.sequence import SequenceExpert
 from mjx_envs.experts.spec import task_spec
@@ -130,23 +138,34 @@ def build_skill(env: Any, stage: Stage, config: ExpertConfig):
   """The skill of one stage (`skills.MoveSkill` or `scripted.ScriptedExpert`)."""
   scene = env.scene
   if stage.kind == "pick_place":
-    return scripted.ScriptedExpert(task_spec(env, goal_index=stage.goal_index), config)
+    if _turns(env, stage):
+      key = libero_env.goal_target_key(len(env.problem.goal), stage.goal_index)
+      return reorient.slot_place_skill(scene, stage.target, stage.place, key, config)
+    expert = scripted.ScriptedExpert(task_spec(env, goal_index=stage.goal_index), config)
+    # Into what a drawer or a door shuts, the palm must fit at the place too.
+    return place_grasp.PlaceAwareGrasp(expert) if _shutter(scene, stage.place) else expert
   if stage.kind == "push":
     key = libero_env.goal_target_key(len(env.problem.goal), stage.goal_index)
     return push.push_skill(scene, stage.target, stage.place, key, config)
   if stage.kind in ("open", "close"):
     if stage.target in scene.sites:
       return articulated.drawer_skill(scene, stage.target, stage.kind == "open", config)
-    raise ValueError(f"{env.problem.source}: no skill yet for {stage.kind} of fixture "
-                     f"{stage.target!r} (a hinged door)")
+    return door.door_skill(scene, stage.target, stage.kind == "close", config)
   if stage.kind in ("turn_on", "turn_off"):
     return articulated.knob_skill(scene, stage.target, stage.kind == "turn_on", config)
   raise ValueError(f"unknown stage kind {stage.kind!r} (expected one of {KINDS})")
 
 
+def _turns(env: Any, stage: Stage) -> bool:
+  """An `In` place that needs the object turned in the hand (`reorient.needs_turn`)."""
+  return (stage.kind == "pick_place" and env.problem.goal[stage.goal_index].name == "In"
+          and reorient.needs_turn(env.scene, stage.target, stage.place))
+
+
 def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any):
   """The scripted expert of a task env: `scripted.ScriptedExpert` for a single pick-and-place,
-  else a `SequenceExpert` over `plan_stages`.
+  else a `SequenceExpert` over `plan_stages`, with a `transit.clear_skill` before every
+  pick-and-place or push that follows another stage.
 
   Args:
     env: a `LiberoTaskEnv` (wrappers are unwrapped) whose observations include `privileged/...`.
@@ -158,10 +177,36 @@ def make_expert(env: Any, config: ExpertConfig | None = None, **overrides: Any):
   """
   base = getattr(env, "unwrapped", env)
   stages = plan_stages(base.problem, base.scene)
-  if len(stages) == 1 and stages[0].kind == "pick_place" and len(base.problem.goal) == 1:
+  if (len(stages) == 1 and stages[0].kind == "pick_place" and len(base.problem.goal) == 1
+      and not _turns(base, stages[0])):
     return scripted.make_expert(env, config, **overrides)
   base, config = scripted.expert_config_for(env, config, **overrides)
-  skills = tuple(build_skill(base, s, config) for s in stages)
+  staged = _spread_shared_places(base, stages, [build_skill(base, s, config) for s in stages])
+  skills, names = [], []
+  for k, s in enumerate(stages):
+    if k > 0 and s.kind in ("pick_place", "push"):
+      # Up and over what the previous stage left the hand next to (done at once if nothing is).
+      skills.append(transit.clear_skill(base.scene, s.target, config))
+      names.append(f"clear:{s.target}")
+    skills.append(staged[k])
+    names.append(f"{s.kind}:{s.target}")
   moved = [s.target for s in stages if s.kind in ("pick_place", "push")]
-  names = tuple(f"{s.kind}:{s.target}" for s in stages)
-  return SequenceExpert(skills, record_obj=moved[0] if moved else "goal_object", names=names)
+  return SequenceExpert(tuple(skills), record_obj=moved[0] if moved else "goal_object",
+                        names=tuple(names))
+
+
+def _spread_shared_places(env: Any, stages: tuple[Stage, ...], skills: list) -> list:
+  """Wraps two pick-and-place stages into the same region site in `shared_region.OffsetPlace`,
+  the first to the region's far side from the second object, the second to its near side."""
+  sites = env.scene.sites
+  places = [i for i, s in enumerate(stages) if s.kind == "pick_place" and s.place in sites]
+  for place in dict.fromkeys(stages[i].place for i in places):
+    pair = [i for i in places if stages[i].place == place]
+    if len(pair) != 2:  # one place: the centre; three or more: no LIBERO task, left as is
+      continue
+    objects = (stages[pair[0]].target, stages[pair[1]].target)
+    spread = shared_region.spread_for(env.scene, objects, sites[place].size)
+    for i, sign in zip(pair, (-1.0, 1.0)):
+      key = libero_env.goal_target_key(len(env.problem.goal), stages[i].goal_index)
+      skills[i] = shared_region.OffsetPlace(skills[i], key, objects[1], spread, sign)
+  return skills

@@ -107,7 +107,7 @@ class ScriptedExpert:
     """[M, 9] obstacles of one world (`obstacles.ObstacleTable.assemble`)."""
     return self.spec.obstacles.assemble(obs)
 
-  def _place_target(self, obs, grasp_local_z):
+  def place_target(self, obs, grasp_local_z):
     """(xy [2], z [] of the object origin) where the object is let go."""
     s, c = self.spec, self.config
     target = obs[f"privileged/{s.target_key}_pos"]
@@ -149,8 +149,11 @@ class ScriptedExpert:
       release = jnp.asarray(c.release_steps[1] - 1, jnp.int32)
     obj_pos, obj_quat = self._obj(obs)
     points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
+    # The carry direction only matters for a neck pinch (`GraspSet.pendulum`): the place xy
+    # does not depend on the grasp height, so 0 stands in for it.
     scores = obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
-                                    poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder))
+                                    poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder),
+                                    toward=self.place_target(obs, 0.0)[0])
     zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
     return ExpertCarry(
       phase=zi, t_phase=zi, t=zi, candidate=jnp.argmax(scores).astype(jnp.int32),
@@ -219,7 +222,7 @@ class ScriptedExpert:
     grasp_quat = poses.grasp_quat(grasp_yaw, axes[carry.candidate],
                              jnp.asarray(s.grasp.tilts)[carry.candidate])
     grasp_local_z = float(s.grasp.points[0, 2])  # same height for every candidate
-    place_xy, place_z = self._place_target(obs, grasp_local_z)
+    place_xy, place_z = self.place_target(obs, grasp_local_z)
     place_xy = place_xy + carry.place_offset
     offset = eef - obj_pos  # live object-to-hand offset (meaningful while held)
     obj_bottom = obj_pos[2] + s.grasp.bottom_z

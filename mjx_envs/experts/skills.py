@@ -70,6 +70,8 @@ class Move:
     max_steps: ... and at most this long (a target blocked by a contact).
     speed: action-norm cap of the position part (times the episode speed factor).
     until: optional `fn(obs) -> bool[]` that ends the move early.
+    until_carry: optional `fn(obs, carry) -> bool[]` that ends it early, for conditions on the
+      carry's per-episode `memo` (a dragged plate reaching the corner of its path).
     precise: near the target use `precise_gain` and the integral (off for pushes: against a
       contact they would only press harder).
   """
@@ -84,6 +86,7 @@ class Move:
   speed: float = 1.0
   until: Callable[[Obs], jax.Array] | None = None
   precise: bool = True
+  until_carry: Callable[[Obs, SkillCarry], jax.Array] | None = None
 
 
 def _zero_memo(obs: Obs, key: jax.Array) -> jax.Array:
@@ -175,7 +178,9 @@ class MoveSkill(Batched):
     reached = ((jnp.linalg.norm(err) < pick([m.pos_tol for m in moves]))
                & (jnp.linalg.norm(rot_err) < pick([m.rot_tol for m in moves]))
                & (carry.t_move >= pick([m.min_steps for m in moves], jnp.int32)))
-    untils = [m.until(obs) if m.until is not None else jnp.zeros((), bool) for m in moves]
+    untils = [(m.until(obs) if m.until is not None else jnp.zeros((), bool))
+              | (m.until_carry(obs, carry) if m.until_carry is not None else jnp.zeros((), bool))
+              for m in moves]
     ended = (reached | jnp.stack(untils)[carry.move]
              | (carry.t_move >= pick([m.max_steps for m in moves], jnp.int32)))
     ended = ended & ~carry.done

@@ -14,7 +14,9 @@ caddy's lowered regions); the other entries of `TASKS` are run by hand
 Measured with seed 0 on the 4 states each (C MuJoCo-sampled, MJX rollouts): every entry of `TASKS`
 4/4, in 73-133 steps. The book goes into the back slot only with the caddy turned to face it
 (`_caddy_facing_the_book`); with the suite's caddy pose it was 0/4 (the book ends on the walls or
-in the wrong compartment), because the expert cannot turn the book in the hand.
+in the wrong compartment), because the expert cannot turn the book in the hand; LIBERO-10 task 5
+itself is served by `mjx_envs.experts.reorient.slot_place_skill`, which turns it
+(`test_libero_10_experts.py`).
 """
 
 import math
