@@ -217,7 +217,7 @@ def drawer_skill(scene, site: str, opening: bool = True,
       Move("insert", at(0.0, HANDLE_PINCH_ABOVE), OPEN, 0.005, 0.08, max_steps=60, speed=0.4),
       Move("pinch", hold, CLOSE, min_steps=12, max_steps=12, speed=0.2),
       Move("pull", pull, CLOSE, max_steps=100, speed=0.6,
-           until=lambda obs: joint_q(obs, jp) < open_below - PULL_PAST),
+           until=lambda obs, carry: joint_q(obs, jp) < open_below - PULL_PAST),
       Move("release", hold, OPEN, min_steps=8, max_steps=8, speed=0.2),
       Move("back_off", back_off, OPEN, 0.02, 0.2, max_steps=40),
     )
@@ -233,7 +233,7 @@ def drawer_skill(scene, site: str, opening: bool = True,
     moves = (
       Move("approach", at(HANDLE_STANDOFF, 0.0), CLOSE, 0.015, 0.1, max_steps=150),
       Move("push", push, CLOSE, max_steps=120, speed=0.3,
-           until=lambda obs: joint_q(obs, jp) > closed_above + 0.002),
+           until=lambda obs, carry: joint_q(obs, jp) > closed_above + 0.002),
       Move("back_off", back_off, CLOSE, 0.02, 0.2, max_steps=40),
     )
   name = "open" if opening else "close"
@@ -280,7 +280,7 @@ def _close_low_drawer(site: str, jp: JointPart, front: float, config: ExpertConf
     Move("descend", at(face + LOW_STANDOFF, 0.0), CLOSE, 0.01, 0.08, max_steps=60, speed=0.5),
     # The target tracks the live handle 2 cm behind its face: the pads keep pressing as it slides.
     Move("push", at(face - 0.02, 0.0), CLOSE, max_steps=120, speed=0.4, precise=False,
-         until=lambda obs: joint_q(obs, jp) > closed_above + 0.002),
+         until=lambda obs, carry: joint_q(obs, jp) > closed_above + 0.002),
     Move("back_off", back_off, CLOSE, 0.02, 0.2, max_steps=40),
   )
   return MoveSkill(f"close:{site}", moves, lambda obs: joint_q(obs, jp) > closed_above,
@@ -339,10 +339,10 @@ def knob_skill(scene, fixture: str, turn_on: bool = True,
   on_from, off_below = predicates.KNOB_ON_FROM, predicates.KNOB_OFF_BELOW
   if turn_on:
     success = lambda obs: joint_q(obs, jp) >= on_from
-    until = lambda obs: joint_q(obs, jp) >= on_from + KNOB_PAST
+    until = lambda obs, carry: joint_q(obs, jp) >= on_from + KNOB_PAST
   else:
     success = lambda obs: joint_q(obs, jp) < off_below
-    until = lambda obs: joint_q(obs, jp) < off_below - 0.002
+    until = lambda obs, carry: joint_q(obs, jp) < off_below - 0.002
   moves = (
     Move("approach", at(KNOB_ABOVE), OPEN, 0.012, 0.08, max_steps=120),
     Move("descend", at(0.0), OPEN, 0.005, 0.06, max_steps=50, speed=0.45),

@@ -138,7 +138,7 @@ def door_skill(scene, fixture: str, closing: bool = True,
     Move("contact", face(0.005), CLOSE, 0.004, 0.1, max_steps=30, speed=0.3, precise=False),
     Move("swing", face(DEPTH, angle_fn=swing_angle), CLOSE, 0.0, 0.1, max_steps=220, speed=0.5,
          # Until 3 mrad past LIBERO's threshold: the door then rests against its stop.
-         precise=False, until=lambda obs: articulated.joint_q(obs, jp) > 0.4 * closed_above),
+         precise=False, until=lambda obs, carry: articulated.joint_q(obs, jp) > 0.4 * closed_above),
     Move("back_off", back_off, CLOSE, 0.02, 0.2, max_steps=40),
   )
   return MoveSkill(f"close:{fixture}", moves, is_closed, config=config)

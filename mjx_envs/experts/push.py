@@ -178,15 +178,14 @@ def push_skill(scene, obj: str, site: str, target_key: str,
   # Each leg starts with the pads re-centred on the object (a plate lags the hand by ~1.5 cm
   # while dragged; starting the second leg from there left too little margin to its edge). The
   # press targets lie below the contact, so "reached" (tolerance 1 mm) never ends a drag: its
-  # `until` / `until_carry` does, or its time limit.
+  # `until` does, or its time limit.
   moves = [Move("close", stay, CLOSE, min_steps=GRIP_SWING, max_steps=GRIP_SWING, speed=0.2)]
-  for i, done_when in ((0, dict(until_carry=at_corner)),
-                       (1, dict(until=lambda obs: success(obs) | slipped(obs)))):
+  for i, until in ((0, at_corner), (1, lambda obs, carry: success(obs) | slipped(obs))):
     moves += [
       Move(f"above_{i}", above, CLOSE, 0.012, 0.12, max_steps=80),
       Move(f"lower_{i}", touch, CLOSE, TOUCH_TOL, 0.15, max_steps=40, speed=0.3),
       Move(f"drag_{i}", drag(i), CLOSE, 0.001, 3.2, max_steps=120, speed=DRAG_SPEED,
-           precise=False, **done_when),
+           precise=False, until=until),
       Move(f"lift_{i}", rise, CLOSE, 0.02, 0.2, max_steps=30),
     ]
   return MoveSkill(f"push:{obj}->{site}", tuple(moves), success, prepare=prepare, config=config)

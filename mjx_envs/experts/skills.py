@@ -7,12 +7,12 @@
 A skill is a static tuple of `Move`s. Each move names a grip-site pose (position [3], xyzw
 quaternion [4]) computed every step from the observation and the carry, the gripper command, and
 when it ends: the pose is reached within `pos_tol` / `rot_tol` after at least `min_steps`, its
-`until(obs)` condition holds (e.g. "the drawer is open"), or `max_steps` pass. Targets may use the
-pose the hand had when the move started (`carry.entry_pos`, `carry.entry_quat`) and the skill's
-`aux(obs)` vector at that moment (`carry.entry_aux`, e.g. the drawer handle's position), which is
-how "pull 15 cm from where the handle was grasped" or "turn the wrist 0.9 rad from the grasp" are
-written; `carry.memo` holds per-episode values that `prepare(obs, key)` chose at `init` (a push's
-waypoints, which of two equivalent hand orientations to use).
+`until(obs, carry)` condition holds (e.g. "the drawer is open"), or `max_steps` pass. Targets may
+use the pose the hand had when the move started (`carry.entry_pos`, `carry.entry_quat`) and the
+skill's `aux(obs)` vector at that moment (`carry.entry_aux`, e.g. the drawer handle's position),
+which is how "pull 15 cm from where the handle was grasped" or "turn the wrist 0.9 rad from the
+grasp" are written; `carry.memo` holds per-episode values that `prepare(obs, key)` chose at
+`init` (a push's waypoints, which of two equivalent hand orientations to use).
 
 After the last move the skill checks `success(obs)` (its own goal predicate, read from privileged
 observations): done if it holds, else it starts over from the first move (a slipped pinch, a
@@ -69,9 +69,8 @@ class Move:
     min_steps: the move lasts at least this long (closing fingers, letting go).
     max_steps: ... and at most this long (a target blocked by a contact).
     speed: action-norm cap of the position part (times the episode speed factor).
-    until: optional `fn(obs) -> bool[]` that ends the move early.
-    until_carry: optional `fn(obs, carry) -> bool[]` that ends it early, for conditions on the
-      carry's per-episode `memo` (a dragged plate reaching the corner of its path).
+    until: optional `fn(obs, carry) -> bool[]` that ends the move early (the carry gives
+      conditions on its per-episode `memo`: a dragged plate reaching the corner of its path).
     precise: near the target use `precise_gain` and the integral (off for pushes: against a
       contact they would only press harder).
   """
@@ -84,9 +83,8 @@ class Move:
   min_steps: int = 0
   max_steps: int = 80
   speed: float = 1.0
-  until: Callable[[Obs], jax.Array] | None = None
+  until: Callable[[Obs, SkillCarry], jax.Array] | None = None
   precise: bool = True
-  until_carry: Callable[[Obs, SkillCarry], jax.Array] | None = None
 
 
 def _zero_memo(obs: Obs, key: jax.Array) -> jax.Array:
@@ -178,8 +176,7 @@ class MoveSkill(Batched):
     reached = ((jnp.linalg.norm(err) < pick([m.pos_tol for m in moves]))
                & (jnp.linalg.norm(rot_err) < pick([m.rot_tol for m in moves]))
                & (carry.t_move >= pick([m.min_steps for m in moves], jnp.int32)))
-    untils = [(m.until(obs) if m.until is not None else jnp.zeros((), bool))
-              | (m.until_carry(obs, carry) if m.until_carry is not None else jnp.zeros((), bool))
+    untils = [m.until(obs, carry) if m.until is not None else jnp.zeros((), bool)
               for m in moves]
     ended = (reached | jnp.stack(untils)[carry.move]
              | (carry.t_move >= pick([m.max_steps for m in moves], jnp.int32)))
