@@ -1,6 +1,8 @@
 """Two places into one region: the objects go side by side instead of onto each other.
 
-  skills = spread_places(scene, (skill_a, skill_b), (obj_a, obj_b), region, target_keys)
+  spread = spread_for(scene, (obj_a, obj_b), region_half)
+  first = OffsetPlace(skill_a, target_key, obj_b, spread, -1.0)   # to the far side from obj_b
+  second = OffsetPlace(skill_b, target_key, obj_b, spread, +1.0)  # to the near side
 
 LIBERO-10 puts two objects into one region in four tasks (both groceries in the basket, both moka
 pots on the stove). The pick-and-place expert aims at the region's centre, so the second object
