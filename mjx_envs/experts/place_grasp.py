@@ -12,9 +12,9 @@ floor; the dropped bowl bounced out of the drawer (states 0 and 2 of the first f
 with the fingers along the cabinet's front went down into it.
 
 `PlaceAwareGrasp` re-chooses the candidate when the skill starts: each candidate is scored with
-`obstacles.score_grasps` twice, at the pick (as the expert does) and moved rigidly with the object
-to the place target, and the candidate whose worse score is best wins (ties: the expert's own
-order). The wrapped expert is otherwise unchanged.
+`ScriptedExpert.grasp_scores` twice, at the pick (as the expert does) and moved rigidly with the
+object to the place target, and the candidate whose worse score is best wins (ties: the expert's
+own order). The wrapped expert is otherwise unchanged.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from mjx_envs.experts import grasps, obstacles, poses
+from mjx_envs.experts import grasps
 from mjx_envs.experts.skills import Batched
 
 
@@ -44,16 +44,14 @@ class PlaceAwareGrasp(Batched):
     s = self.spec
     obj_pos, obj_quat = obs[f"privileged/{s.obj}_pos"], obs[f"privileged/{s.obj}_quat"]
     points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
-    table = s.obstacles.assemble(obs)
-    yaw_now = poses.hand_yaw(obs["eef_quat"])
-    shoulder = jnp.asarray(s.shoulder)
-    pick = obstacles.score_grasps(s.grasp, points, axes, obj_pos, table, yaw_now, shoulder)
+    pick = self.expert.grasp_scores(obs, obj_pos, points, axes)
     # Where the object's origin is let go (the expert's own place rule).
     place_xy, place_z = self.expert.place_target(
       obs, float(s.grasp.points[0, 2]))
     place = jnp.concatenate([place_xy, jnp.reshape(place_z, (1,))])
     moved = points - obj_pos + place
-    at_place = obstacles.score_grasps(s.grasp, moved, axes, place, table, yaw_now, shoulder)
+    # (`toward` is the place itself here: no carry direction, as for every non-neck grasp.)
+    at_place = self.expert.grasp_scores(obs, place, moved, axes)
     return pick, at_place
 
   def init_single(self, obs, key=None):

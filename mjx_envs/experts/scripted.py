@@ -107,6 +107,16 @@ class ScriptedExpert:
     """[M, 9] obstacles of one world (`obstacles.ObstacleTable.assemble`)."""
     return self.spec.obstacles.assemble(obs)
 
+  def grasp_scores(self, obs, obj_pos, points, axes) -> jax.Array:
+    """[K] scores (`obstacles.score_grasps`) of grasp candidates `points` [K, 3] / `axes` [K] on
+    the object with its origin at `obj_pos` [3], against this world's obstacles and hand."""
+    s = self.spec
+    # The carry direction only matters for a neck pinch (`GraspSet.pendulum`): the place xy
+    # does not depend on the grasp height, so 0 stands in for it.
+    return obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
+                                  poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder),
+                                  toward=self.place_target(obs, 0.0)[0])
+
   def place_target(self, obs, grasp_local_z):
     """(xy [2], z [] of the object origin) where the object is let go."""
     s, c = self.spec, self.config
@@ -149,11 +159,7 @@ class ScriptedExpert:
       release = jnp.asarray(c.release_steps[1] - 1, jnp.int32)
     obj_pos, obj_quat = self._obj(obs)
     points, axes = grasps.candidate_grasps(s.grasp, obj_pos, obj_quat)
-    # The carry direction only matters for a neck pinch (`GraspSet.pendulum`): the place xy
-    # does not depend on the grasp height, so 0 stands in for it.
-    scores = obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
-                                    poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder),
-                                    toward=self.place_target(obs, 0.0)[0])
+    scores = self.grasp_scores(obs, obj_pos, points, axes)
     zi, zf = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
     return ExpertCarry(
       phase=zi, t_phase=zi, t=zi, candidate=jnp.argmax(scores).astype(jnp.int32),
