@@ -160,6 +160,16 @@ def segment_distance(a: jax.Array, b: jax.Array, obstacles: jax.Array, samples: 
   return jnp.min(distance(a + t * (b - a), obstacles), axis=0)
 
 
+def tallest_near_path(a: jax.Array, b: jax.Array, obstacles: jax.Array,
+                      margin: float) -> jax.Array:
+  """Top [] of the tallest obstacle within `margin` (xy) of the segment a-b ([2] each), or -inf
+  when none is (or there are no obstacles): the height a move along a-b must clear."""
+  if not obstacles.shape[0]:
+    return jnp.asarray(-jnp.inf)
+  near = segment_distance(a, b, obstacles) < margin
+  return jnp.max(jnp.where(near, obstacles[:, 8], -jnp.inf))
+
+
 def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
                  obj_pos: jax.Array, obstacles: jax.Array, yaw_now: jax.Array,
                  shoulder: jax.Array, yaw_weight: float = 0.01, clearance_cap: float = 0.03,

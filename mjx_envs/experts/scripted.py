@@ -194,12 +194,9 @@ class ScriptedExpert:
 
   def _carry_bottom(self, obs, start_xy, place_xy, place_bottom, extra):
     """Object-bottom height that clears obstacles near the straight carry path and the target."""
-    obst = self._obstacles(obs)
-    tallest = place_bottom
-    if obst.shape[0]:
-      near = obstacles.segment_distance(start_xy, place_xy, obst) < self.config.path_margin
-      tallest = jnp.maximum(tallest, jnp.max(jnp.where(near, obst[:, 8], -jnp.inf)))
-    return tallest + self.config.carry_clearance + extra
+    tallest = obstacles.tallest_near_path(start_xy, place_xy, self._obstacles(obs),
+                                          self.config.path_margin)
+    return jnp.maximum(place_bottom, tallest) + self.config.carry_clearance + extra
 
   def step_single(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
     """One control step of one world: `(carry, action [7], extras)`.

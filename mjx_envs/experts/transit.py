@@ -61,12 +61,8 @@ def clear_skill(scene, obj: str, config: ExpertConfig = ExpertConfig()) -> MoveS
 
   def tallest(obs, start_xy):
     """Top of the tallest obstacle near the path from `start_xy` to the object [], or -inf."""
-    obst = table.assemble(obs)
-    if not obst.shape[0]:
-      return jnp.asarray(-jnp.inf)
-    p = obs[f"privileged/{obj}_pos"]
-    near = obstacles.segment_distance(start_xy, p[:2], obst) < PATH_MARGIN
-    return jnp.max(jnp.where(near, obst[:, 8], -jnp.inf))
+    return obstacles.tallest_near_path(start_xy, obs[f"privileged/{obj}_pos"][:2],
+                                       table.assemble(obs), PATH_MARGIN)
 
   def safe_z(obs):
     """Grip-site height that crosses the obstacles on the way from the hand to the object."""
