@@ -46,6 +46,22 @@ from mjx_envs.experts.spec import TaskSpec, task_spec
 
 # Sent to a world whose observation is not finite: arm still, gripper open (the settle action).
 SAFE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN)
+
+
+def guard_non_finite(obs: dict[str, jax.Array], old_carry: Any, new_carry: Any,
+                     action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
+  """The NaN guard of one world's expert step: when any float in `obs` is not finite (the
+  physics blew up), `SAFE_ACTION` replaces `action` [7] and `old_carry` is kept, so an expert
+  never emits NaN and a NaN never enters its carry.
+
+  Returns:
+    (carry, action [7], finite []: bool).
+  """
+  floats = [x for x in jax.tree.leaves(obs) if jnp.issubdtype(x.dtype, jnp.floating)]
+  finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats]))
+  action = jnp.where(finite, action, jnp.asarray(SAFE_ACTION, jnp.float32))
+  carry = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_carry, old_carry)
+  return carry, action, finite
 # `extras["done"]`: retreating and within this distance of the retreat point, or this long in it.
 RETREAT_DONE_DISTANCE = 0.02  # m
 RETREAT_DONE_STEPS = 30
@@ -206,12 +222,8 @@ class ScriptedExpert:
     says which worlds were affected).
     """
     new_carry, action, extras = self._step(carry, obs, key)
-    floats = [x for x in jax.tree.leaves(obs) if jnp.issubdtype(x.dtype, jnp.floating)]
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats]))
-    action = jnp.where(finite, action, jnp.asarray(SAFE_ACTION, jnp.float32))
-    new_carry = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_carry, carry)
-    extras = {**extras, "finite": finite}
-    return new_carry, action, extras
+    new_carry, action, finite = guard_non_finite(obs, carry, new_carry, action)
+    return new_carry, action, {**extras, "finite": finite}
 
   def _step(self, carry: ExpertCarry, obs: dict[str, jax.Array], key: jax.Array):
     c, s = self.config, self.spec

@@ -27,7 +27,7 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 
-from mjx_envs.experts.scripted import SAFE_ACTION
+from mjx_envs.experts.scripted import guard_non_finite
 from mjx_envs.experts.skills import Batched
 
 
@@ -89,11 +89,7 @@ class SequenceExpert(Batched):
       carries.append(jax.tree.map(lambda a, b, i=i: jnp.where(advance & (nxt == i), a, b),
                                   fresh, kept))
     new_carry = SequenceCarry(stage=nxt, carries=tuple(carries))
-    # NaN guard: a blown-up world is sent the settle action and keeps its carry.
-    floats = [x for x in jax.tree.leaves(obs) if jnp.issubdtype(x.dtype, jnp.floating)]
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats]))
-    action = jnp.where(finite, action, jnp.asarray(SAFE_ACTION, jnp.float32))
-    new_carry = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_carry, carry)
+    new_carry, action, finite = guard_non_finite(obs, carry, new_carry, action)
     extras = {"stage": stage, "phase": phases[stage], "done": dones[n - 1] & (stage == n - 1),
               "finite": finite}
     return new_carry, action, extras
