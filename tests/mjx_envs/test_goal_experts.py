@@ -215,14 +215,10 @@ def _kitchen_obs(env, row, drawer_q=None, eef=None):
   drawer's slide set to `drawer_q` and the grip site reported at `eef` (hand pointing down)."""
   m = env.scene.mj_model
   d = mujoco.MjData(m)
-  row = np.asarray(row, np.float64)
-  d.qpos[:] = row[:m.nq]
-  for f, pose in zip(env.scene.fixture_names, row[m.nq:].reshape(-1, 7)):
-    d.mocap_pos[env.scene.entities[f].mocap_id] = pose[:3]
-    d.mocap_quat[env.scene.entities[f].mocap_id] = pose[3:]
+  init_states.apply_row(env.scene, np.asarray(row, np.float64), d)
   if drawer_q is not None:
     d.qpos[predicates.m_qposadr(m, env.scene.sites[TOP].joint_names[0])] = drawer_q
-  mujoco.mj_forward(m, d)
+    mujoco.mj_forward(m, d)
   obs = dict(env._extra_obs(mjx.put_data(m, d)))  # pylint: disable=protected-access
   if eef is not None:
     obs["eef_pos"] = jnp.asarray(eef, jnp.float32)

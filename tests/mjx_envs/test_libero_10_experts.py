@@ -79,11 +79,7 @@ def _initial_obs(env, task, index=0):
   m = env.scene.mj_model
   d = mujoco.MjData(m)
   row = init_states.load(init_states.path_for(L10, task), env.scene.state_size)[index]
-  d.qpos[:] = row[:m.nq]
-  for f, pose in zip(env.scene.fixture_names, row[m.nq:].reshape(-1, 7)):
-    d.mocap_pos[env.scene.entities[f].mocap_id] = pose[:3]
-    d.mocap_quat[env.scene.entities[f].mocap_id] = pose[3:]
-  mujoco.mj_forward(m, d)
+  init_states.apply_row(env.scene, row, d)
   obs = env._extra_obs(mjx.put_data(m, d))  # pylint: disable=protected-access
   return {k: jnp.asarray(v) for k, v in obs.items()}
 
