@@ -6,7 +6,6 @@ import re
 import subprocess
 import sys
 
-import pytest
 
 SCRIPT = pathlib.Path(__file__).parents[3] / "benchmarks" / "bench_render.py"
 
@@ -32,4 +31,6 @@ def test_bench_render_prints_a_row_per_configuration():
   for row in rows:
     worlds_s, images_s = float(row[6]), float(row[7])
     assert worlds_s > 0
-    assert images_s == pytest.approx(2 * worlds_s, rel=1e-3)  # two cameras per world
+    # Two cameras per world; both columns are printed rounded to whole numbers, so 2 x the rounded
+    # worlds/s can be off from the rounded images/s by up to 1.5.
+    assert abs(images_s - 2 * worlds_s) <= 1.5
