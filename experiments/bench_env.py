@@ -12,8 +12,10 @@ rendered into the observations every control step, 128^2 by default, with shadow
 
 What is timed: `jit(lax.scan)` of `vmap(env.step)` over `--steps` steps with uniform random
 actions in [-1, 1] (a fresh action per world and step), chained from call to call with the state
-donated, after the ahead-of-time compile (reported) and one untimed warm-up call. `--loop rollout` times the evaluation loop
-instead (`mjx_envs.rollout.Rollout.run`: policy, success latching and per-world masking).
+donated, after the ahead-of-time compile (reported) and one untimed warm-up call. `--loop rollout`
+times the evaluation loop instead (`mjx_envs.rollout.Rollout.run`: policy, success latching and
+per-world masking). `--polish_iterations N` sets the env's CG polish after each Newton solve (0:
+MJX's Newton alone, as before the polish existed; `mjx_envs.control.stepping.solve`).
 Worlds start from the task's initial states (world b from row b mod min(50, largest batch)),
 reset once per mode by one compiled batched reset.
 
@@ -66,6 +68,9 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--quick", action="store_true", help="2 batch sizes, 5 steps, 0.5 s per row")
   p.add_argument("--budget_s", type=float, default=540.0, help="start no row after this long")
   p.add_argument("--xla_cache", default="", help="persistent XLA compilation cache directory")
+  p.add_argument("--polish_iterations", type=int, default=-1,
+                 help="CG polish after each Newton solve (-1: the env's default, 0: none); "
+                      "see mjx_envs.control.stepping.solve")
   return p.parse_args(argv)
 
 
@@ -182,8 +187,10 @@ def run(args: argparse.Namespace) -> list[dict]:
   start, rows, header_printed = time.perf_counter(), [], False
   for t in tasks:
     for mode in modes:
+      polish = {} if args.polish_iterations < 0 else {
+        "solver_polish_iterations": args.polish_iterations}
       env = mjx_envs.load(names[t], image_size=args.image_size,
-                          render_cameras=CAMERAS if mode == "cameras" else ())
+                          render_cameras=CAMERAS if mode == "cameras" else (), **polish)
       if not header_printed:
         info = env.unwrapped.scene.contact_report() if hasattr(env.unwrapped, "scene") else {}
         print(f"task {args.suite}/{t}: {names[t].split('/')[1]}; {info}")

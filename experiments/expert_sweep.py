@@ -17,7 +17,8 @@ success rate the table counts how the failures ended, from the recorded object t
 `--solver_iterations N` raises the Newton iteration cap of the env's physics (default: the
 arena's 8) for this process only: an A/B check of whether a failure is a contact blow-up of the
 unconverged solver (see `mjx_envs.tasks.init_states`: the same cap ejected stacked objects while
-settling in C MuJoCo).
+settling in C MuJoCo). `--polish_iterations N` sets the CG polish after each Newton solve
+(`mjx_envs.control.stepping.solve`; 0 turns it off, as before it existed).
 The evaluation harness (`python -m experiments.evaluate --policy expert`) gives the same success
 rates without the diagnostics.
 """
@@ -60,6 +61,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                  help="root of <suite>/<task>.npy initial states (e.g. a make_init_states --out)")
   p.add_argument("--solver_iterations", type=int, default=0,
                  help="Newton iteration cap of the physics (0: the env's own, 8)")
+  p.add_argument("--polish_iterations", type=int, default=-1,
+                 help="CG polish after each Newton solve (-1: the env's default, 0: none)")
   args = p.parse_args(argv)
   if jax.default_backend() == "cpu" and args.states > 128:
     p.error("--states > 128 on CPU: a vmapped MJX step at B=256 deadlocked on XLA-CPU")
@@ -120,17 +123,19 @@ def _groups(suite: str, task_ids: list[int]):
 
 def sweep_suite(suite: str, task_ids: list[int], states: int, seed: int,
                 deterministic: bool, solver_iterations: int = 0,
-                init_dir: str = init_states.INIT_DIR) -> list[dict]:
+                init_dir: str = init_states.INIT_DIR, polish_iterations: int = -1) -> list[dict]:
   """Runs the expert on the first `states` initial states of each task; returns per-task rows.
 
-  `solver_iterations` > 0 overrides the Newton cap of the (process-wide cached) scene models.
+  `solver_iterations` > 0 overrides the Newton cap of the (process-wide cached) scene models;
+  `polish_iterations` >= 0 the env's CG polish (`mjx_envs.control.stepping.solve`).
   """
+  polish = {} if polish_iterations < 0 else {"solver_polish_iterations": polish_iterations}
   names = suites.get_suite(suite).tasks
   out = []
   for group in _groups(suite, task_ids):
     if solver_iterations > 0:
       suites.scene(suite, names[group[0]]).mj_model.opt.iterations = solver_iterations
-    env = mjx_envs.load(f"{suite}/{names[group[0]]}", render_cameras=())
+    env = mjx_envs.load(f"{suite}/{names[group[0]]}", render_cameras=(), **polish)
     expert = experts.make_expert(env, randomize=not deterministic)
     fn = rollout.make_rollout(env, expert, max_steps=env.config.episode_length,
                               record=_record(expert))
@@ -196,12 +201,13 @@ def main(argv=None) -> int:
       print(f"--tasks {bad}: {suite} has tasks 0..{n_tasks - 1}", file=sys.stderr)
       return 2
     rows += sweep_suite(suite, ids, args.states, args.seed, args.deterministic,
-                        args.solver_iterations, args.init_dir)
+                        args.solver_iterations, args.init_dir, args.polish_iterations)
   print(format_table(rows))
   if args.json:
     evaluation.write_json(args.json, {
       "backend": jax.default_backend(), "seed": args.seed, "deterministic": args.deterministic,
       "solver_iterations": args.solver_iterations or None, "init_dir": args.init_dir,
+      "polish_iterations": None if args.polish_iterations < 0 else args.polish_iterations,
       "tasks": rows})
     print(f"wrote {args.json}")
   return 0

@@ -41,6 +41,15 @@ CPU were 17-24 ms for all sets, inside run-to-run noise, so the choice rests on 
     box, so 4 leaves no margin; 100/50 iterations change nothing measurable;
   * elliptic friction cones with impratio 20, as robosuite: with pyramidal cones the high pad
     friction (2) softens the normal direction and the pads sink 1 cm into a grasped object;
+  * after each Newton solve, up to 32 conjugate-gradient iterations warm-started at its answer
+    (`ManipulationConfig.solver_polish_iterations`, `control.stepping.solve`). This is not a
+    MuJoCo option but the env's stepping: MJX-JAX's float32 Newton line search can stall in a
+    crowded contact scene (LIBERO-10's nine groceries in a basket scene), stop "converged" with
+    wrong contact forces and kick untouched objects until the scene goes NaN. With the polish
+    the LIBERO-10 basket tasks 0, 1 and 7 went from 0/4, 0/4, 2/4 to 4/4 each (CPU, states 0-3).
+    A polish of 8 iterations also fixed task 0 but left task 1 at 1/4. Cost on the CPU (8 worlds,
+    random actions): 35 -> 21 control steps/s on LIBERO-10 task 0, 48 -> 32 on LIBERO-Spatial
+    task 0; `solver_polish_iterations=0` restores MJX's Newton alone;
   * fluid forces off (LIBERO sets air density/viscosity; negligible at these speeds).
 """
 

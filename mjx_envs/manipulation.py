@@ -66,6 +66,9 @@ class ManipulationConfig:
   nominal_arm_qpos: tuple[float, ...] = tuple(float(x) for x in panda.INIT_ARM_QPOS)
   # MJX backend: "jax" (CPU and GPU, the project default).
   impl: str = "jax"
+  # Conjugate-gradient iterations after each Newton constraint solve (`control.stepping.solve`:
+  # float32 Newton can stall in crowded contact scenes); 0 = MJX's Newton only.
+  solver_polish_iterations: int = 32
 
 
 class ManipulationEnv(base.MjxEnv):
@@ -91,6 +94,10 @@ class ManipulationEnv(base.MjxEnv):
     n_substeps = config.ctrl_dt / config.sim_dt
     if abs(n_substeps - round(n_substeps)) > 1e-6 or round(n_substeps) < 1:
       raise ValueError(f"ctrl_dt={config.ctrl_dt} is not a multiple of sim_dt={config.sim_dt}")
+    if config.solver_polish_iterations < 0:
+      raise ValueError(
+        f"solver_polish_iterations must be >= 0, got {config.solver_polish_iterations}"
+      )
     if len(config.nominal_arm_qpos) != 7:
       raise ValueError(f"nominal_arm_qpos needs 7 joints, got {len(config.nominal_arm_qpos)}")
     self._n_substeps = int(round(n_substeps))
@@ -237,7 +244,7 @@ class ManipulationEnv(base.MjxEnv):
         ctrl = d.ctrl.at[arm.actuator_ids].set(tau)
         return ctrl.at[arm.finger_actuator_ids].set(gripper.finger_targets(accum))
 
-      return (stepping.step(m, d, ctrl_fn), accum), None
+      return (stepping.step(m, d, ctrl_fn, cfg.solver_polish_iterations), accum), None
 
     (d, accum), _ = jax.lax.scan(
       substep, (d, state.info["gripper_accum"]), None, length=self._n_substeps
