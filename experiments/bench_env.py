@@ -184,11 +184,11 @@ def run(args: argparse.Namespace) -> list[dict]:
         f"{jax.__version__}; loop {args.loop}, {steps} steps per call, >= {seconds:g} s per row")
   header = (f"{'task':<6} {'mode':<8} {'batch':>6} {'compile_s':>9} {'steps':>6} "
             f"{'control st/s':>14} {'physics st/s':>15} {'ms/step':>10} {'finite':>6}")
+  polish = {} if args.polish_iterations < 0 else {
+    "solver_polish_iterations": args.polish_iterations}
   start, rows, header_printed = time.perf_counter(), [], False
   for t in tasks:
     for mode in modes:
-      polish = {} if args.polish_iterations < 0 else {
-        "solver_polish_iterations": args.polish_iterations}
       env = mjx_envs.load(names[t], image_size=args.image_size,
                           render_cameras=CAMERAS if mode == "cameras" else (), **polish)
       if not header_printed:

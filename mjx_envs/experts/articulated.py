@@ -37,7 +37,7 @@ import numpy as np
 
 from mjx_envs.experts import grasps, poses
 from mjx_envs.experts.config import CLOSE, OPEN, ExpertConfig
-from mjx_envs.experts.skills import Move, MoveSkill
+from mjx_envs.experts.skills import Move, MoveSkill, hold_entry, rise_from_entry
 from mjx_envs.tasks import predicates
 
 HANDLE_PINCH_ABOVE = 0.015  # grip site above the handle bar's centre [m]
@@ -194,9 +194,6 @@ def drawer_skill(scene, site: str, opening: bool = True,
       return h + offset_u * u + offset_z * up, hand(obs, carry)
     return target
 
-  def hold(obs, carry):
-    return carry.entry_pos, carry.entry_quat
-
   def pull(obs, carry):  # keep the grasp offset to the live handle, lead it along the slide
     h, u = _handle(obs, jp)
     return carry.entry_pos + (h - carry.entry_aux) + PULL_LEAD * u, carry.entry_quat
@@ -215,10 +212,10 @@ def drawer_skill(scene, site: str, opening: bool = True,
       Move("align", at(HANDLE_STANDOFF, HANDLE_PINCH_ABOVE), OPEN, 0.006, 0.06, max_steps=25,
            speed=0.3),
       Move("insert", at(0.0, HANDLE_PINCH_ABOVE), OPEN, 0.005, 0.08, max_steps=60, speed=0.4),
-      Move("pinch", hold, CLOSE, min_steps=12, max_steps=12, speed=0.2),
+      Move("pinch", hold_entry, CLOSE, min_steps=12, max_steps=12, speed=0.2),
       Move("pull", pull, CLOSE, max_steps=100, speed=0.6,
            until=lambda obs, carry: joint_q(obs, jp) < open_below - PULL_PAST),
-      Move("release", hold, OPEN, min_steps=8, max_steps=8, speed=0.2),
+      Move("release", hold_entry, OPEN, min_steps=8, max_steps=8, speed=0.2),
       Move("back_off", back_off, OPEN, 0.02, 0.2, max_steps=40),
     )
   elif float(jp.part[2]) < LOW_HANDLE:
@@ -327,14 +324,8 @@ def knob_skill(scene, fixture: str, turn_on: bool = True,
   def at(height):
     return lambda obs, carry: (bar(obs)[0] + height * up, down(obs))
 
-  def hold(obs, carry):
-    return carry.entry_pos, carry.entry_quat
-
   def twist(obs, carry):
     return carry.entry_pos, poses.quat_mul(_rz(jnp.float32(turn)), carry.entry_quat)
-
-  def rise(obs, carry):
-    return carry.entry_pos + KNOB_ABOVE * up, carry.entry_quat
 
   on_from, off_below = predicates.KNOB_ON_FROM, predicates.KNOB_OFF_BELOW
   if turn_on:
@@ -346,10 +337,10 @@ def knob_skill(scene, fixture: str, turn_on: bool = True,
   moves = (
     Move("approach", at(KNOB_ABOVE), OPEN, 0.012, 0.08, max_steps=120),
     Move("descend", at(0.0), OPEN, 0.005, 0.06, max_steps=50, speed=0.45),
-    Move("pinch", hold, CLOSE, min_steps=12, max_steps=12, speed=0.2),
+    Move("pinch", hold_entry, CLOSE, min_steps=12, max_steps=12, speed=0.2),
     Move("turn", twist, CLOSE, 0.01, 0.05, max_steps=60, speed=0.2, until=until),
-    Move("release", hold, OPEN, min_steps=8, max_steps=8, speed=0.2),
-    Move("rise", rise, OPEN, 0.02, 0.2, max_steps=40),
+    Move("release", hold_entry, OPEN, min_steps=8, max_steps=8, speed=0.2),
+    Move("rise", rise_from_entry(KNOB_ABOVE), OPEN, 0.02, 0.2, max_steps=40),
   )
   name = "turn_on" if turn_on else "turn_off"
   return MoveSkill(f"{name}:{fixture}", moves, success, config=config)

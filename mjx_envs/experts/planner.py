@@ -139,14 +139,13 @@ def build_skill(env: Any, stage: Stage, config: ExpertConfig):
   scene = env.scene
   if stage.kind == "pick_place":
     if _turns(env, stage):
-      key = libero_env.goal_target_key(len(env.problem.goal), stage.goal_index)
-      return reorient.slot_place_skill(scene, stage.target, stage.place, key, config)
+      return reorient.slot_place_skill(scene, stage.target, stage.place, _target_key(env, stage),
+                                       config)
     expert = scripted.ScriptedExpert(task_spec(env, goal_index=stage.goal_index), config)
     # Into what a drawer or a door shuts, the palm must fit at the place too.
     return place_grasp.PlaceAwareGrasp(expert) if _shutter(scene, stage.place) else expert
   if stage.kind == "push":
-    key = libero_env.goal_target_key(len(env.problem.goal), stage.goal_index)
-    return push.push_skill(scene, stage.target, stage.place, key, config)
+    return push.push_skill(scene, stage.target, stage.place, _target_key(env, stage), config)
   if stage.kind in ("open", "close"):
     if stage.target in scene.sites:
       return articulated.drawer_skill(scene, stage.target, stage.kind == "open", config)
@@ -154,6 +153,11 @@ def build_skill(env: Any, stage: Stage, config: ExpertConfig):
   if stage.kind in ("turn_on", "turn_off"):
     return articulated.knob_skill(scene, stage.target, stage.kind == "turn_on", config)
   raise ValueError(f"unknown stage kind {stage.kind!r} (expected one of {KINDS})")
+
+
+def _target_key(env: Any, stage: Stage) -> str:
+  """Observation stem (`privileged/<key>_pos`) of the place of the goal `stage` achieves."""
+  return libero_env.goal_target_key(len(env.problem.goal), stage.goal_index)
 
 
 def _turns(env: Any, stage: Stage) -> bool:
@@ -207,6 +211,6 @@ def _spread_shared_places(env: Any, stages: tuple[Stage, ...], skills: list) -> 
     objects = (stages[pair[0]].target, stages[pair[1]].target)
     spread = shared_region.spread_for(env.scene, objects, sites[place].size)
     for i, sign in zip(pair, (-1.0, 1.0)):
-      key = libero_env.goal_target_key(len(env.problem.goal), stages[i].goal_index)
-      skills[i] = shared_region.OffsetPlace(skills[i], key, objects[1], spread, sign)
+      skills[i] = shared_region.OffsetPlace(skills[i], _target_key(env, stages[i]), objects[1],
+                                            spread, sign)
   return skills

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 
 from mjx_envs.experts import grasps, obstacles, poses
 from mjx_envs.experts.config import CLOSE, ExpertConfig
-from mjx_envs.experts.skills import Move, MoveSkill
+from mjx_envs.experts.skills import Move, MoveSkill, hold_entry, rise_from_entry
 
 HOVER = 0.05  # hover height of the pads above the object's top [m]
 # Pad bottom target this far below the object's top while pressing and dragging [m]: the OSC's
@@ -87,7 +87,6 @@ def push_skill(scene, obj: str, site: str, target_key: str,
   half = footprint_half(models[obj])
   lo, hi = grasps.collision_extent(models[obj])
   table = obstacles.ObstacleTable.from_scene(scene, obj)
-  up = jnp.array([0.0, 0.0, 1.0])
 
   def region(obs):
     return obs[f"privileged/{target_key}_pos"], obs[f"privileged/{target_key}_size"]
@@ -169,23 +168,17 @@ def push_skill(scene, obj: str, site: str, target_key: str,
     centre, size = region(obs)
     return jnp.all(jnp.abs(pos(obs)[:2] - centre[:2]) < size[:2] - INSIDE_MARGIN)
 
-  def rise(obs, carry):
-    return carry.entry_pos + HOVER * up, carry.entry_quat
-
-  def stay(obs, carry):
-    return carry.entry_pos, carry.entry_quat
-
   # Each leg starts with the pads re-centred on the object (a plate lags the hand by ~1.5 cm
   # while dragged; starting the second leg from there left too little margin to its edge). The
   # press targets lie below the contact, so "reached" (tolerance 1 mm) never ends a drag: its
   # `until` does, or its time limit.
-  moves = [Move("close", stay, CLOSE, min_steps=GRIP_SWING, max_steps=GRIP_SWING, speed=0.2)]
+  moves = [Move("close", hold_entry, CLOSE, min_steps=GRIP_SWING, max_steps=GRIP_SWING, speed=0.2)]
   for i, until in ((0, at_corner), (1, lambda obs, carry: success(obs) | slipped(obs))):
     moves += [
       Move(f"above_{i}", above, CLOSE, 0.012, 0.12, max_steps=80),
       Move(f"lower_{i}", touch, CLOSE, TOUCH_TOL, 0.15, max_steps=40, speed=0.3),
       Move(f"drag_{i}", drag(i), CLOSE, 0.001, 3.2, max_steps=120, speed=DRAG_SPEED,
            precise=False, until=until),
-      Move(f"lift_{i}", rise, CLOSE, 0.02, 0.2, max_steps=30),
+      Move(f"lift_{i}", rise_from_entry(HOVER), CLOSE, 0.02, 0.2, max_steps=30),
     ]
   return MoveSkill(f"push:{obj}->{site}", tuple(moves), success, prepare=prepare, config=config)

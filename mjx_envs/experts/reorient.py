@@ -29,7 +29,7 @@ import numpy as np
 
 from mjx_envs.experts import grasps, poses
 from mjx_envs.experts.config import CLOSE, OPEN, ExpertConfig
-from mjx_envs.experts.skills import Move, MoveSkill
+from mjx_envs.experts.skills import Move, MoveSkill, hold_entry, rise_from_entry
 
 PREGRASP = 0.09  # approach this far above the grasp point [m]
 LIFT = 0.14  # lift the grasp point this far [m]
@@ -127,20 +127,11 @@ def slot_place_skill(scene, obj: str, region: str, target_key: str = "goal_targe
   def descend(obs, carry):
     return grasp_pose(obs)[0], poses.down_quat(carry.memo[0])
 
-  def hold(obs, carry):
-    return carry.entry_pos, carry.entry_quat
-
-  def lift(obs, carry):
-    return carry.entry_pos + LIFT * up, carry.entry_quat
-
   def over(obs, carry):
     return slot(obs, carry, CARRY_ABOVE), poses.down_quat(carry.memo[1])
 
   def lower(obs, carry):
     return slot(obs, carry, HOVER), poses.down_quat(carry.memo[1])
-
-  def rise(obs, carry):
-    return carry.entry_pos + RISE * up, carry.entry_quat
 
   def inside(obs):  # the object's origin in the region box (fixture frame), as LIBERO's In
     rot = grasps.quat_xyzw_to_mat(obs[f"privileged/{fixture}_quat"])
@@ -151,15 +142,15 @@ def slot_place_skill(scene, obj: str, region: str, target_key: str = "goal_targe
   moves = (
     Move("approach", approach, OPEN, 0.01, 0.1, max_steps=120),
     Move("descend", descend, OPEN, 0.005, 0.06, max_steps=60, speed=0.45),
-    Move("pinch", hold, CLOSE, min_steps=PINCH_STEPS, max_steps=PINCH_STEPS, speed=0.2),
-    Move("lift", lift, CLOSE, 0.015, 0.1, max_steps=60, speed=0.6),
+    Move("pinch", hold_entry, CLOSE, min_steps=PINCH_STEPS, max_steps=PINCH_STEPS, speed=0.2),
+    Move("lift", rise_from_entry(LIFT), CLOSE, 0.015, 0.1, max_steps=60, speed=0.6),
     Move("carry", over, CLOSE, 0.01, 0.08, max_steps=160, speed=0.6),
     # Square up over the slot with the offset measured after the carry (6 mm of clearance each
     # side of a 2.9 cm book in the 4.1 cm slot), then straight down.
     Move("align", over, CLOSE, 0.003, 0.04, max_steps=50, speed=0.25),
     Move("lower", lower, CLOSE, 0.004, 0.05, max_steps=80, speed=0.3),
-    Move("release", hold, OPEN, min_steps=RELEASE_STEPS, max_steps=RELEASE_STEPS, speed=0.2),
-    Move("rise", rise, OPEN, 0.02, 0.2, max_steps=40),
+    Move("release", hold_entry, OPEN, min_steps=RELEASE_STEPS, max_steps=RELEASE_STEPS, speed=0.2),
+    Move("rise", rise_from_entry(RISE), OPEN, 0.02, 0.2, max_steps=40),
   )
   aux = lambda obs: obs[f"privileged/{obj}_pos"] - obs["eef_pos"]
   return MoveSkill(f"slot_place:{obj}", moves, inside, aux=aux, prepare=prepare, config=config)

@@ -47,6 +47,10 @@ from mjx_envs.experts.spec import TaskSpec, task_spec
 # Sent to a world whose observation is not finite: arm still, gripper open (the settle action).
 SAFE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN)
 
+# `extras["done"]`: retreating and within this distance of the retreat point, or this long in it.
+RETREAT_DONE_DISTANCE = 0.02  # m
+RETREAT_DONE_STEPS = 30
+
 
 def guard_non_finite(obs: dict[str, jax.Array], old_carry: Any, new_carry: Any,
                      action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
@@ -62,9 +66,6 @@ def guard_non_finite(obs: dict[str, jax.Array], old_carry: Any, new_carry: Any,
   action = jnp.where(finite, action, jnp.asarray(SAFE_ACTION, jnp.float32))
   carry = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_carry, old_carry)
   return carry, action, finite
-# `extras["done"]`: retreating and within this distance of the retreat point, or this long in it.
-RETREAT_DONE_DISTANCE = 0.02  # m
-RETREAT_DONE_STEPS = 30
 
 
 @struct.dataclass

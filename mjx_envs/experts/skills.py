@@ -12,7 +12,8 @@ use the pose the hand had when the move started (`carry.entry_pos`, `carry.entry
 skill's `aux(obs)` vector at that moment (`carry.entry_aux`, e.g. the drawer handle's position),
 which is how "pull 15 cm from where the handle was grasped" or "turn the wrist 0.9 rad from the
 grasp" are written; `carry.memo` holds per-episode values that `prepare(obs, key)` chose at
-`init` (a push's waypoints, which of two equivalent hand orientations to use).
+`init` (a push's waypoints, which of two equivalent hand orientations to use). `hold_entry` (stay
+put while the fingers close or open) and `rise_from_entry(h)` are the targets most skills share.
 
 After the last move the skill checks `success(obs)` (its own goal predicate, read from privileged
 observations): done if it holds, else it starts over from the first move (a slipped pinch, a
@@ -85,6 +86,20 @@ class Move:
   speed: float = 1.0
   until: Callable[[Obs, SkillCarry], jax.Array] | None = None
   precise: bool = True
+
+
+def hold_entry(obs: Obs, carry: SkillCarry):
+  """Move target: the pose the hand had when the move started (closing or opening the fingers)."""
+  del obs
+  return carry.entry_pos, carry.entry_quat
+
+
+def rise_from_entry(height: float) -> Callable[[Obs, SkillCarry], tuple[jax.Array, jax.Array]]:
+  """Move target: `height` [m] straight above the pose the hand had when the move started."""
+  def target(obs: Obs, carry: SkillCarry):
+    del obs
+    return carry.entry_pos + jnp.array([0.0, 0.0, height], jnp.float32), carry.entry_quat
+  return target
 
 
 def _zero_memo(obs: Obs, key: jax.Array) -> jax.Array:

@@ -5,12 +5,12 @@ compiled microwave, the planner's stages and `make_expert`'s dispatch for task 9
 the door skill existed), the refusal to open a door, the place-aware grasp choice for the bowl
 into task 3's drawer (`place_grasp`), the book's turn onto the caddy's slot (`reorient`: which
 stages need it, the place yaw), and the side-by-side place targets of two objects sharing a
-region (`shared_region`, task 8's moka pots). Physics (slow; one compile each of task 9's and task 3's
-kitchens, 40-110 s apiece on a shared 2-core CPU): the door skill alone swings the microwave door
-shut, and the drawer skill alone shuts task 3's bottom drawer, from the shipped initial states,
-each judged by LIBERO's own `Close` predicate (`predicates.GoalChecker`). Per-task success rates
-of the full experts come from `python -m experiments.expert_sweep --suite libero_10`, not from
-here.
+region (`shared_region`, task 8's moka pots). Physics (slow; one compile each of task 9's and
+task 3's kitchens, 40-110 s apiece on a shared 2-core CPU): the door skill alone swings the
+microwave door shut, and the drawer skill alone shuts task 3's bottom drawer, from the shipped
+initial states, each judged by LIBERO's own `Close` predicate (`predicates.GoalChecker`). Per-task
+success rates of the full experts come from `python -m experiments.expert_sweep --suite
+libero_10`, not from here.
 """
 
 import jax
@@ -74,28 +74,22 @@ def test_door_skill_refuses_to_open_and_non_doors(env):
     door.door_skill(env.scene, MUG)
 
 
-def _initial_obs(env, task, index=0):
-  """Privileged observations of shipped initial state `index`, from C MuJoCo (no compile)."""
+def _initial_obs(env, task, index=0, hand=False):
+  """Privileged observations of shipped initial state `index`, from C MuJoCo (no compile); with
+  `hand`, also the initial grip-site pose (`eef_pos`, xyzw `eef_quat`)."""
   m = env.scene.mj_model
   d = mujoco.MjData(m)
   row = init_states.load(init_states.path_for(L10, task), env.scene.state_size)[index]
   init_states.apply_row(env.scene, row, d)
   obs = env._extra_obs(mjx.put_data(m, d))  # pylint: disable=protected-access
-  return {k: jnp.asarray(v) for k, v in obs.items()}
-
-
-def _with_hand(env, obs, task, index=0):
-  """`obs` plus the initial grip-site pose (`eef_pos`, xyzw `eef_quat`) from C MuJoCo."""
-  m = env.scene.mj_model
-  d = mujoco.MjData(m)
-  row = init_states.load(init_states.path_for(L10, task), env.scene.state_size)[index]
-  d.qpos[:] = row[:m.nq]
-  mujoco.mj_kinematics(m, d)
-  site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "gripper0_grip_site")
-  wxyz = np.zeros(4)
-  mujoco.mju_mat2Quat(wxyz, d.site_xmat[site])
-  return {**obs, "eef_pos": jnp.asarray(d.site_xpos[site], jnp.float32),
-          "eef_quat": jnp.asarray(np.r_[wxyz[1:], wxyz[:1]], jnp.float32)}
+  obs = {k: jnp.asarray(v) for k, v in obs.items()}
+  if hand:
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "gripper0_grip_site")
+    wxyz = np.zeros(4)
+    mujoco.mju_mat2Quat(wxyz, d.site_xmat[site])
+    obs["eef_pos"] = jnp.asarray(d.site_xpos[site], jnp.float32)
+    obs["eef_quat"] = jnp.asarray(np.r_[wxyz[1:], wxyz[:1]], jnp.float32)
+  return obs
 
 
 def test_bowl_grasp_for_the_drawer_keeps_the_palm_off_the_cabinet():
@@ -110,7 +104,7 @@ def test_bowl_grasp_for_the_drawer_keeps_the_palm_off_the_cabinet():
   assert len(wrapped) == 1 and wrapped[0].spec.obj == "akita_black_bowl_1"
   skill = wrapped[0]
   for index in range(4):
-    obs = _with_hand(env3, _initial_obs(env3, task, index), task, index)
+    obs = _initial_obs(env3, task, index, hand=True)
     pick, place = (np.asarray(x) for x in skill.scores(obs))
     own = int(np.argmax(pick))
     chosen = int(skill.init_single(obs).candidate)
@@ -136,7 +130,7 @@ def test_only_the_book_needs_turning_and_its_hand_turns_onto_the_slot():
   expert = experts.make_expert(env5)
   assert isinstance(expert, sequence.SequenceExpert)
   assert expert.spec.stages == ("pick_place:black_book_1",)
-  obs = _with_hand(env5, _initial_obs(env5, task), task)
+  obs = _initial_obs(env5, task, hand=True)
   yaw_grasp, yaw_place = np.asarray(expert.skills[0].prepare(obs, None))
   fingers = yaw_place - np.pi / 2  # the fingers close along the hand's y axis
   assert abs(np.sin(fingers)) < 1e-5  # along world x
