@@ -142,6 +142,9 @@ class ScriptedExpert:
     gs = s.grasp
     if s.relation == "On" and s.target_is_object:
       z = target[2] + s.target_top - gs.bottom_z + c.place_hover
+    elif s.relation == "On" and any(s.band_offset):  # a tilted site: the band's axis
+      band = jnp.asarray(s.band_offset, jnp.float32)
+      return target[:2] + band[:2], target[2] + band[2] - gs.bottom_z + c.place_hover
     elif s.relation == "On":  # a region site: rest on its top face
       z = target[2] + size[2] - gs.bottom_z + c.place_hover
     else:
@@ -241,6 +244,11 @@ class ScriptedExpert:
     place_xy, place_z = self.place_target(obs, grasp_local_z)
     place_xy = place_xy + carry.place_offset
     offset = eef - obj_pos  # live object-to-hand offset (meaningful while held)
+    # The place targets correct for slip in the hand through that offset. A neck-pinched bottle
+    # (`GraspSet.pendulum`) swings under the hand instead: moving the hand against the swing pumps
+    # it (LIBERO-Goal task 9 swung +-2 cm for 100+ steps above the rack), so the hand itself goes
+    # over the place point and the hanging bottle settles below it.
+    place_offset = offset.at[:2].set(0.0) if s.grasp.pendulum else offset
     obj_bottom = obj_pos[2] + s.grasp.bottom_z
     # Pre-grasp up the (tilted) tool axis: the last approach runs along the pinched wall.
     tilt = jnp.asarray(s.grasp.tilts)[carry.candidate]
@@ -321,8 +329,8 @@ class ScriptedExpert:
     near_place = jnp.linalg.norm(obj_pos[:2] - place_xy) < c.near_place
     carry_level = carry_bottom - s.grasp.bottom_z
     carry_z = jnp.where(near_place, jnp.minimum(carry_level, place_z + c.slow_zone), carry_level)
-    carry_t = jnp.concatenate([place_xy + offset[:2], (carry_z + offset[2])[None]])
-    lower_t = jnp.concatenate([place_xy + offset[:2], (place_z + offset[2])[None]])
+    carry_t = jnp.concatenate([place_xy + place_offset[:2], (carry_z + offset[2])[None]])
+    lower_t = jnp.concatenate([place_xy + place_offset[:2], (place_z + offset[2])[None]])
     release_t = eef
     retreat_t = jnp.concatenate([hold_xy, carry_bottom[None]])
     # Descents pause while the hand is off to the side (at full reach the arm drifts while going

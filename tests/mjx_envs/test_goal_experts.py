@@ -11,6 +11,7 @@ the stove's front region (task 5's goal), the knob skill (TurnOn), and open-then
 middle drawer via a `SequenceExpert`. Per-task success rates over 50 initial states come from
 `python -m experiments.expert_sweep --suite libero_goal`, not from here."""
 
+import dataclasses
 import types
 
 import jax
@@ -23,7 +24,9 @@ import pytest
 import mjx_envs
 from mjx_envs import experts, objects
 from mjx_envs.bddl import Predicate
-from mjx_envs.experts import articulated, grasps, obstacles, push, sequence, transit
+from mjx_envs.experts import (articulated, grasps, obstacles, push, scripted, sequence,
+                              transit)
+from mjx_envs.experts import spec as spec_lib
 from mjx_envs.experts.planner import Stage, plan_stages
 from mjx_envs.tasks import init_states, predicates, suites
 
@@ -110,6 +113,34 @@ def test_task_spec_per_goal_predicate():
                                                       "goal1_target")
   with pytest.raises(ValueError, match="goal_index 2 out of range"):
     experts.task_spec(env, goal_index=2)
+
+
+RACK = "wine_rack_1_top_region"
+
+
+def test_tilted_site_band_offset():
+  # LIBERO's On(object, site) tests R (x - p) against the site box (R: world-from-site): for the
+  # rack's 62.5-degree `top_region` the band runs up the shelf, so the place target moves there;
+  # level sites keep their centre (zero offset, the expert's program unchanged).
+  task = suites.get_suite(GOAL).tasks[9]
+  scene = suites.scene(GOAL, task)
+  assert spec_lib.site_band_offset(scene, "wooden_cabinet_1_top_side") == (0.0, 0.0, 0.0)
+  m = scene.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_kinematics(m, d)
+  site = scene.sites[RACK]
+  off = np.asarray(spec_lib.site_band_offset(scene, RACK))
+  rot = d.site_xmat[site.site_id].reshape(3, 3)
+  np.testing.assert_allclose(rot @ off, [0.0, 0.0, spec_lib.TILTED_SITE_DEPTH], atol=1e-9)
+  # The offset points up the shelf: the shelf's top face is higher at the target than at the
+  # site centre (the lip's front edge, where a bottle aimed at the centre landed off the band).
+  shelf = max((g for g in range(m.ngeom) if m.geom_bodyid[g] == m.site_bodyid[site.site_id]
+               and m.geom_contype[g] and m.geom_size[g][1] > 0.05), key=lambda g: m.geom_size[g][1])
+  normal = d.geom_xmat[shelf].reshape(3, 3)[:, 2]
+  assert 0.5 < normal[2] < 0.99  # tilted
+  assert float(normal[:2] @ off[:2]) < 0.0  # horizontal step towards the rising side
+  spec = experts.task_spec(types.SimpleNamespace(problem=suites.problem(GOAL, task), scene=scene))
+  np.testing.assert_allclose(spec.band_offset, off)
 
 
 @pytest.fixture(scope="module")
@@ -353,6 +384,29 @@ def test_plate_is_dragged_to_the_front_of_the_stove(sim, kitchen):
   # two differ from the sweep's (float32 MJX).
   assert np.all(np.abs(path[-1, :, 2] - path[0, :, 2]) < 0.005), path[-1, :, 2]
   assert np.all(dist.min(0) < 0.5 * dist[0]), (dist[0], dist.min(0))
+
+
+@pytest.mark.slow
+def test_wine_bottle_goes_onto_the_tilted_rack(sim, kitchen):
+  # Task 9's pick-and-place (neck pinch, the hand over the place point while the bottle hangs
+  # from it), driven in the shared kitchen against LIBERO's On of the rack's tilted region. With
+  # the hand chasing the live bottle-to-hand offset the sweep measured 2/4 (bottles swinging
+  # +-2 cm for 100+ steps, released off the lip); with the pendulum carry 24/24 (CPU, first 24
+  # states), with or without the band target.
+  env, rows = kitchen
+  site = env.scene.sites[RACK]
+  poses = [_kitchen_obs(env, row)[1].site_xpos[site.site_id] for row in rows]
+  extra = {"privileged/test_region_pos": jnp.asarray(np.stack(poses), jnp.float32),
+           "privileged/test_region_size": jnp.tile(jnp.asarray(site.size, jnp.float32),
+                                                   (len(rows), 1))}
+  goal = (Predicate("On", ("wine_bottle_1", RACK)),)
+  problem = dataclasses.replace(env.problem, goal=goal)
+  spec = experts.task_spec(types.SimpleNamespace(problem=problem, scene=env.scene))
+  assert any(spec.band_offset)
+  _, config = scripted.expert_config_for(env)
+  expert = scripted.ScriptedExpert(dataclasses.replace(spec, target_key="test_region"), config)
+  _, ever, _, _ = _drive(sim, expert, goal, 200, extra_obs=extra)
+  assert ever.all(), ever
 
 
 @pytest.mark.slow
