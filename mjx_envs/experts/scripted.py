@@ -14,7 +14,8 @@ Phases per world (`PHASES`): approach above the grasp (gripper open, wrist turne
 yaw) -> descend -> close -> lift -> carry above the place target -> lower -> release -> retreat. The
 grasp candidate (bowl wall / box axis) is chosen once, by `init`, by finger clearance
 (`grasps.score_grasps`); its target pose is then recomputed every step from the live object pose,
-and the carry targets use the live object-to-hand offset, so slip in the hand is corrected. A lost
+and the carry targets use the live object-to-hand offset, so slip in the hand is corrected (a
+neck-pinched bottle, which swings under the hand, is carried with the hand over the place). A lost
 object (too far from the fingers while lifting or carrying) sends the world back to `approach`.
 
 Motion is a saturated proportional law on the OSC_POSE deltas (action 1 = 5 cm / 0.5 rad per
