@@ -141,11 +141,13 @@ class ScriptedExpert:
     target = obs[f"privileged/{s.target_key}_pos"]
     size = obs[f"privileged/{s.target_key}_size"]
     gs = s.grasp
+    xy = target[:2]
     if s.relation == "On" and s.target_is_object:
       z = target[2] + s.target_top - gs.bottom_z + c.place_hover
     elif s.relation == "On" and any(s.band_offset):  # a tilted site: the band's axis
       band = jnp.asarray(s.band_offset, jnp.float32)
-      return target[:2] + band[:2], target[2] + band[2] - gs.bottom_z + c.place_hover
+      xy = xy + band[:2]
+      z = target[2] + band[2] - gs.bottom_z + c.place_hover
     elif s.relation == "On":  # a region site: rest on its top face
       z = target[2] + size[2] - gs.bottom_z + c.place_hover
     else:
@@ -154,7 +156,7 @@ class ScriptedExpert:
       top = target[2] + size[2]
       palm_z = top + c.container_palm_clearance - grasps.PALM_ABOVE_SITE
       z = jnp.minimum(palm_z - grasp_local_z, top - 0.02)
-    return target[:2], z
+    return xy, z
 
   # ---- API -------------------------------------------------------------------------------------
 
@@ -249,7 +251,7 @@ class ScriptedExpert:
     # (`GraspSet.pendulum`) swings under the hand instead: moving the hand against the swing pumps
     # it (LIBERO-Goal task 9 swung +-2 cm for 100+ steps above the rack), so the hand itself goes
     # over the place point and the hanging bottle settles below it.
-    place_offset = offset.at[:2].set(0.0) if s.grasp.pendulum else offset
+    place_dxy = jnp.zeros(2, offset.dtype) if s.grasp.pendulum else offset[:2]
     obj_bottom = obj_pos[2] + s.grasp.bottom_z
     # Pre-grasp up the (tilted) tool axis: the last approach runs along the pinched wall.
     tilt = jnp.asarray(s.grasp.tilts)[carry.candidate]
@@ -330,8 +332,8 @@ class ScriptedExpert:
     near_place = jnp.linalg.norm(obj_pos[:2] - place_xy) < c.near_place
     carry_level = carry_bottom - s.grasp.bottom_z
     carry_z = jnp.where(near_place, jnp.minimum(carry_level, place_z + c.slow_zone), carry_level)
-    carry_t = jnp.concatenate([place_xy + place_offset[:2], (carry_z + offset[2])[None]])
-    lower_t = jnp.concatenate([place_xy + place_offset[:2], (place_z + offset[2])[None]])
+    carry_t = jnp.concatenate([place_xy + place_dxy, (carry_z + offset[2])[None]])
+    lower_t = jnp.concatenate([place_xy + place_dxy, (place_z + offset[2])[None]])
     release_t = eef
     retreat_t = jnp.concatenate([hold_xy, carry_bottom[None]])
     # Descents pause while the hand is off to the side (at full reach the arm drifts while going

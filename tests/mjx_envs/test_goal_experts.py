@@ -132,8 +132,8 @@ def test_tilted_site_band_offset():
   off = np.asarray(spec_lib.site_band_offset(scene, RACK))
   rot = d.site_xmat[site.site_id].reshape(3, 3)
   np.testing.assert_allclose(rot @ off, [0.0, 0.0, spec_lib.TILTED_SITE_DEPTH], atol=1e-9)
-  # The offset points up the shelf: the shelf's top face is higher at the target than at the
-  # site centre (the lip's front edge, where a bottle aimed at the centre landed off the band).
+  # The offset points up the shelf: its horizontal part runs against the horizontal part of the
+  # shelf's normal, towards the side where the shelf rises.
   shelf = max((g for g in range(m.ngeom) if m.geom_bodyid[g] == m.site_bodyid[site.site_id]
                and m.geom_contype[g] and m.geom_size[g][1] > 0.05), key=lambda g: m.geom_size[g][1])
   normal = d.geom_xmat[shelf].reshape(3, 3)[:, 2]
@@ -257,6 +257,16 @@ def _kitchen_obs(env, row, drawer_q=None, eef=None):
   return obs, d
 
 
+def _test_region_obs(env, rows, region):
+  """`privileged/test_region_pos` / `_size` [B, 3] of `region` in each initial state of `rows`:
+  a place target for a skill built with `target_key="test_region"`."""
+  site = env.scene.sites[region]
+  poses = [_kitchen_obs(env, row)[1].site_xpos[site.site_id] for row in rows]
+  return {"privileged/test_region_pos": jnp.asarray(np.stack(poses), jnp.float32),
+          "privileged/test_region_size": jnp.tile(jnp.asarray(site.size, jnp.float32),
+                                                  (len(rows), 1))}
+
+
 def test_clear_skill_goes_over_the_open_drawer(kitchen):
   # Task 3: after opening the top drawer the hand backs off 8 cm in front of the handle; the
   # straight way to the bowl crosses the open drawer's front (measured: it pushed the drawer shut).
@@ -365,11 +375,7 @@ def test_plate_is_dragged_to_the_front_of_the_stove(sim, kitchen):
   # same region) against LIBERO's own On predicate of the table region.
   env, rows = kitchen
   region = "main_table_stove_front_region"
-  site = env.scene.sites[region]
-  poses = [_kitchen_obs(env, row)[1].site_xpos[site.site_id] for row in rows]  # the table's pose
-  extra = {"privileged/test_region_pos": jnp.asarray(np.stack(poses), jnp.float32),
-           "privileged/test_region_size": jnp.tile(jnp.asarray(site.size, jnp.float32),
-                                                   (len(rows), 1))}
+  extra = _test_region_obs(env, rows, region)  # the table's pose
   skill = push.push_skill(env.scene, "plate_1", region, target_key="test_region")
   plate = lambda state: state.obs["privileged/plate_1_pos"]
   _, ever, _, _, path = _drive(sim, skill, (Predicate("On", ("plate_1", region)),), 300,
@@ -394,11 +400,7 @@ def test_wine_bottle_goes_onto_the_tilted_rack(sim, kitchen):
   # +-2 cm for 100+ steps, released off the lip); with the pendulum carry 24/24 (CPU, first 24
   # states), with or without the band target.
   env, rows = kitchen
-  site = env.scene.sites[RACK]
-  poses = [_kitchen_obs(env, row)[1].site_xpos[site.site_id] for row in rows]
-  extra = {"privileged/test_region_pos": jnp.asarray(np.stack(poses), jnp.float32),
-           "privileged/test_region_size": jnp.tile(jnp.asarray(site.size, jnp.float32),
-                                                   (len(rows), 1))}
+  extra = _test_region_obs(env, rows, RACK)
   goal = (Predicate("On", ("wine_bottle_1", RACK)),)
   problem = dataclasses.replace(env.problem, goal=goal)
   spec = experts.task_spec(types.SimpleNamespace(problem=problem, scene=env.scene))
