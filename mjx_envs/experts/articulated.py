@@ -44,6 +44,12 @@ HANDLE_PINCH_ABOVE = 0.015  # grip site above the handle bar's centre [m]
 HANDLE_STANDOFF = 0.10  # pre-grasp distance in front of the handle, along the pull [m]
 PULL_LEAD = 0.04  # pull target this far ahead of the grasped handle [m]
 PULL_PAST = 0.01  # pull until this far past LIBERO's open threshold (the slide stops at -0.16)
+# Approach speed cap (action norm). The handles are near the arm's reach (elbow at -0.9 rad): at
+# full speed the decelerating arm overshot the stand-off by 3 cm, against the command, and the
+# slow `align` move then spent its whole 25 steps coming back (LIBERO-Goal task 3, states 0-2).
+# At 0.6 the approach takes ~10 steps longer and `align` ends in a few: the open stage is done
+# ~10 steps sooner.
+APPROACH_SPEED = 0.6
 BACK_OFF = 0.08  # after letting go, back away along the pull and up by half of it [m]
 # A handle this low above the fixture's base [m] is closed by a downward hand: the horizontal hand's
 # palm capsule reaches 12.6 cm below its grip site (half its 20 cm length plus its radius).
@@ -206,7 +212,8 @@ def drawer_skill(scene, site: str, opening: bool = True,
   if opening:
     success = lambda obs: joint_q(obs, jp) < open_below
     moves = (
-      Move("approach", at(HANDLE_STANDOFF, HANDLE_PINCH_ABOVE), OPEN, 0.015, 0.1, max_steps=150),
+      Move("approach", at(HANDLE_STANDOFF, HANDLE_PINCH_ABOVE), OPEN, 0.015, 0.1, max_steps=150,
+           speed=APPROACH_SPEED),
       # Square up in front of the handle first: height and side are right before going in, so
       # the palm, 10 cm below the grip site, never sags onto what stands below the handle.
       Move("align", at(HANDLE_STANDOFF, HANDLE_PINCH_ABOVE), OPEN, 0.006, 0.06, max_steps=25,

@@ -111,6 +111,11 @@ class ObstacleTable:
   def __len__(self) -> int:
     return len(self.objects) + len(self.parts)
 
+  @property
+  def sliding(self) -> np.ndarray:
+    """bool [M]: the rows of `assemble` that move on a slide joint (drawer parts)."""
+    return np.array([False] * len(self.objects) + [p.joint >= 0 for p in self.parts], bool)
+
   @staticmethod
   def _get(obs, key):
     if key not in obs:
@@ -174,9 +179,10 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
                  obj_pos: jax.Array, obstacles: jax.Array, yaw_now: jax.Array,
                  shoulder: jax.Array, yaw_weight: float = 0.01, clearance_cap: float = 0.03,
                  reach_comfort: float = 0.70, reach_weight: float = 1.0,
-                 toward: jax.Array | None = None, swing_weight: float = 0.03) -> jax.Array:
-  """Scores grasp candidates: clearance of pads and palm from obstacles, minus wrist rotation
-  and minus over-reach.
+                 toward: jax.Array | None = None, swing_weight: float = 0.03,
+                 sliding: np.ndarray | None = None, slide_pad_weight: float = 0.5) -> jax.Array:
+  """Scores grasp candidates: clearance of pads and palm from obstacles (a pad near a drawer
+  costs extra), minus wrist rotation and minus over-reach.
 
   A pad (palm) only meets obstacles whose top is above the pad's (palm's) bottom at the grasp:
   the hand comes down vertically, so anything higher in its column is in the way. Reach is the
@@ -202,6 +208,15 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
       sine of the angle between their fingers and the carry direction: accelerations along the
       fingers press the bottle into a pad instead of swinging it. Ignored for other grasps.
     swing_weight: see `toward` [m].
+    sliding: optional bool [M] (`ObstacleTable.sliding`): the obstacles on a slide joint. A pad
+      within `clearance_cap` of one of them also costs `slide_pad_weight` times its missing
+      clearance, on top of the overall clearance. An open drawer overhangs what stands in front of
+      the cabinet: a palm that overlaps it pushes it back along its slide, but a pad that comes
+      down on it lands there. On LIBERO-Goal task 3 (the bowl under the open top drawer) both rim
+      grasps along the slide overlap the drawer with the palm by ~2.8 cm and tied. With the grasp
+      forced, the wall whose pad met the drawer floor's edge lifted the bowl in 0 of 12 states,
+      and the opposite wall in 10 of 12.
+    slide_pad_weight: see `sliding`.
 
   Returns:
     [K] scores (higher is better); clearances are capped, so among free candidates the smallest
@@ -216,7 +231,7 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
   else:
     pads = jnp.stack([g + grasps.PAD_REACH * u, g - grasps.PAD_REACH * u], 1)  # [K, 2, 2]
   if obstacles.shape[0] == 0:
-    clear = jnp.full(points.shape[:1], clearance_cap)
+    clear = slide_pad = jnp.full(points.shape[:1], clearance_cap)
   else:
     top = obstacles[:, 8]
     pad_bottom = points[:, 2] - grasps.PAD_HALF_HEIGHT  # [K]
@@ -229,13 +244,18 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
     d_palm = d_palm - grasps.PALM_HALF_WIDTH
     d_palm = jnp.where(top[None] > palm_bottom[:, None], d_palm, jnp.inf)
     clear = jnp.minimum(jnp.min(d_pad, -1), jnp.min(d_palm, -1))
+    if sliding is not None and np.any(sliding):
+      slide_pad = jnp.min(d_pad[:, np.asarray(sliding, bool)], -1)
+    else:
+      slide_pad = jnp.full(points.shape[:1], clearance_cap)
   # The hand turns to the wrapped yaw in [-pi/4, 3pi/4) (keeps joint 7 far from its limits);
   # the commanded rotation is the plain difference to the current yaw.
   turn = jnp.abs(grasps.hand_yaw_for_axis(axis_angles) - yaw_now)
   flange = points + grasps.FLANGE_ABOVE_SITE * grasps.tool_up(axis_angles, jnp.asarray(gs.tilts))
   reach = jnp.linalg.norm(flange - shoulder, axis=-1)
   over = jnp.maximum(reach - reach_comfort, 0.0)
-  score = jnp.minimum(clear, clearance_cap) - yaw_weight * turn - reach_weight * over
+  score = (jnp.minimum(clear, clearance_cap) - yaw_weight * turn - reach_weight * over
+           + slide_pad_weight * (jnp.minimum(slide_pad, clearance_cap) - clearance_cap))
   if toward is not None and gs.pendulum:
     d = jnp.asarray(toward)[:2] - obj_pos[:2]
     d = d / jnp.maximum(jnp.linalg.norm(d), 1e-6)

@@ -51,7 +51,7 @@ class PlaceAwareGrasp(Batched):
     place = jnp.concatenate([place_xy, jnp.reshape(place_z, (1,))])
     moved = points - obj_pos + place
     # (`toward` is the place itself here: no carry direction, as for every non-neck grasp.)
-    at_place = self.expert.grasp_scores(obs, place, moved, axes)
+    at_place = self.expert.grasp_scores(obs, place, moved, axes, closed=True)
     return pick, at_place
 
   def init_single(self, obs, key=None):

@@ -125,15 +125,21 @@ class ScriptedExpert:
     """[M, 9] obstacles of one world (`obstacles.ObstacleTable.assemble`)."""
     return self.spec.obstacles.assemble(obs)
 
-  def grasp_scores(self, obs, obj_pos, points, axes) -> jax.Array:
+  def grasp_scores(self, obs, obj_pos, points, axes, closed: bool = False) -> jax.Array:
     """[K] scores (`obstacles.score_grasps`) of grasp candidates `points` [K, 3] / `axes` [K] on
-    the object with its origin at `obj_pos` [3], against this world's obstacles and hand."""
+    the object with its origin at `obj_pos` [3], against this world's obstacles and hand.
+
+    `closed`: score the hand with its fingers already closed on the object (at the place,
+    `place_grasp.PlaceAwareGrasp`): the extra cost of an open pad's descent column near a sliding
+    part (`score_grasps(sliding=...)`) is left out, since the pads sit at the object's wall.
+    """
     s = self.spec
     # The carry direction only matters for a neck pinch (`GraspSet.pendulum`): the place xy
     # does not depend on the grasp height, so 0 stands in for it.
     return obstacles.score_grasps(s.grasp, points, axes, obj_pos, self._obstacles(obs),
                                   poses.hand_yaw(obs["eef_quat"]), jnp.asarray(s.shoulder),
-                                  toward=self.place_target(obs, 0.0)[0])
+                                  toward=self.place_target(obs, 0.0)[0],
+                                  sliding=None if closed else s.obstacles.sliding)
 
   def place_target(self, obs, grasp_local_z):
     """(xy [2], z [] of the object origin) where the object is let go."""

@@ -24,8 +24,8 @@ import pytest
 import mjx_envs
 from mjx_envs import experts, objects
 from mjx_envs.bddl import Predicate
-from mjx_envs.experts import (articulated, grasps, obstacles, push, scripted, sequence,
-                              transit)
+from mjx_envs.experts import (articulated, grasps, obstacles, place_grasp, push, scripted,
+                              sequence, transit)
 from mjx_envs.experts import spec as spec_lib
 from mjx_envs.experts.planner import Stage, plan_stages
 from mjx_envs.tasks import init_states, predicates, suites
@@ -239,6 +239,40 @@ def test_neck_pinch_prefers_fingers_along_the_carry():
           jnp.array([-0.5, 0.0, 1.2]))
   np.testing.assert_array_equal(obstacles.score_grasps(*args),
                                 obstacles.score_grasps(*args, toward=toward))
+
+
+def test_bowl_grasp_keeps_its_pad_off_the_open_drawer(kitchen):
+  # Task 3, state 1, the top drawer open over the bowl: the palm of both rim grasps along the
+  # drawer's slide overlaps the drawer by ~2.8 cm, but the one on the wall under the drawer also
+  # brings its outer pad down onto the drawer floor's edge. Measured (first 12 states, each
+  # candidate forced): the wall facing away from the cabinet placed the bowl in 10/12, each of
+  # the other three walls in 0/12 (never lifted). Scored by the overlaps alone the two walls along
+  # the slide tied and the pad-on-drawer one won in 4 of 12 states; the pads' clearance from
+  # sliding parts now costs extra.
+  env, rows = kitchen
+  expert = experts.make_expert(env)
+  wrapped = [s for s in expert.skills if isinstance(s, place_grasp.PlaceAwareGrasp)]
+  assert len(wrapped) == 1
+  skill = wrapped[0]
+  table = skill.spec.obstacles
+  sliding = table.sliding
+  assert sliding.shape == (len(table),) and not sliding[:len(table.objects)].any()
+  assert sliding.any()  # the cabinet's drawers
+  for q in (-0.14, -0.15):
+    obs, _ = _kitchen_obs(env, rows[1], drawer_q=q, eef=(-0.09, 0.0, 1.15))
+    pick, place = skill.scores(obs)
+    chosen = int(jnp.argmax(jnp.minimum(pick, place)))
+    bowl = obs[f"privileged/{BOWL}_pos"]
+    points, axes = grasps.candidate_grasps(skill.spec.grasp, bowl, obs[f"privileged/{BOWL}_quat"])
+    u = jnp.stack([jnp.cos(axes), jnp.sin(axes)], -1)
+    outward = jnp.sign(jnp.sum((points[:, :2] - bowl[:2]) * u, -1, keepdims=True))
+    pads = points[:, :2] + grasps.PAD_REACH * outward * u
+    drawer = np.asarray(table.assemble(obs))[sliding]
+    d = np.asarray(obstacles.distance(pads, jnp.asarray(drawer))).min(-1) - grasps.PAD_HALF_WIDTH
+    assert d[chosen] > 0.03, (q, chosen, d)  # the chosen pad comes down clear of the drawer
+    assert d.min() < 0.0  # ... and some candidate's would not
+    # The wall facing away from the cabinet (+y here), as in the forced runs.
+    assert float(points[chosen, 1]) > float(bowl[1]) + 0.03
 
 
 def _kitchen_obs(env, row, drawer_q=None, eef=None):
