@@ -83,6 +83,14 @@ class ExpertConfig:
   # _within_reach`): the farthest legitimate grasps, the bowls in the open drawer and on the
   # cabinet, need up to ~0.78 over their 50 initial states; the Panda tops out near 0.85.
   max_reach: float = 0.80
+  # A place on a level region site (`On`, e.g. the cabinet top) whose flange would be farther than
+  # this from the shoulder moves towards the shoulder by the excess, up to the site's smaller
+  # half-size less the object's radius and `place_edge_margin`. LIBERO-Goal task 2 (the wine
+  # bottle on the cabinet top) lowered at 0.76-0.79 m in every state, where the arm met its
+  # limits: the wrist correction grew until the physics went non-finite (1 of 24 states on the
+  # CPU, 15 of 50 on an H200).
+  place_reach_comfort: float = 0.72
+  place_edge_margin: float = 0.01
   # Randomisation (uniform ranges; `randomize=False` uses the midpoints and no drift).
   randomize: bool = True
   pregrasp_height: tuple[float, float] = (0.07, 0.11)

@@ -51,6 +51,9 @@ SAFE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN)
 # `extras["done"]`: retreating and within this distance of the retreat point, or this long in it.
 RETREAT_DONE_DISTANCE = 0.02  # m
 RETREAT_DONE_STEPS = 30
+# A fixture part whose top lies within this far above an `On` region site's face is what the
+# object rests on there (`ScriptedExpert._support_top`) [m].
+SUPPORT_BAND = 0.05
 
 
 def guard_non_finite(obs: dict[str, jax.Array], old_carry: Any, new_carry: Any,
@@ -154,8 +157,10 @@ class ScriptedExpert:
       band = jnp.asarray(s.band_offset, jnp.float32)
       xy = xy + band[:2]
       z = target[2] + band[2] - gs.bottom_z + c.place_hover
-    elif s.relation == "On":  # a region site: rest on its top face
-      z = target[2] + size[2] - gs.bottom_z + c.place_hover
+    elif s.relation == "On":  # a region site: rest on what stands there (at least its top face)
+      top = self._support_top(obs, xy, target[2] + size[2])
+      z = top - gs.bottom_z + c.place_hover
+      xy = self._toward_shoulder(xy, z + float(gs.points[0, 2]), size)
     else:
       # In a region: as low as the palm may go above the region's top (a basket's walls), but
       # with the origin inside the region.
@@ -163,6 +168,35 @@ class ScriptedExpert:
       palm_z = top + c.container_palm_clearance - grasps.PALM_ABOVE_SITE
       z = jnp.minimum(palm_z - grasp_local_z, top - 0.02)
     return xy, z
+
+  def _support_top(self, obs, xy, site_top):
+    """Height [] the object comes to rest on at `xy` [2] of a region site whose top face is at
+    `site_top`: the highest fixture part whose footprint holds `xy` and whose top lies within
+    `SUPPORT_BAND` above the face, else the face. A stove's cook region sits 1.8 cm inside the
+    stove's body: lowered to the region's face, a moka pot stood on the body, the `placed`
+    check never held, and the lower kept pressing for its whole time limit while the live
+    hand offset chased the pot tipping in the pinch (LIBERO-10 task 8: the first pot fell over
+    on release, 13 of 50 states on an H200)."""
+    rows = self._obstacles(obs)[len(self.spec.obstacles.objects):]
+    if rows.shape[0] == 0:
+      return site_top
+    under = obstacles.distance(xy, rows) <= 0.0
+    near = (rows[:, 8] > site_top) & (rows[:, 8] < site_top + SUPPORT_BAND)
+    return jnp.maximum(site_top, jnp.max(jnp.where(under & near, rows[:, 8], -jnp.inf)))
+
+  def _toward_shoulder(self, xy, site_z, size):
+    """Place xy [2] on a level region site moved towards the shoulder when the flange (hand
+    pointing down, grip site at `site_z`) would be beyond `config.place_reach_comfort`; by at most
+    the site's smaller half-size less the object's radius and `config.place_edge_margin`, so
+    the object's origin stays inside the site (`On` checks the origin)."""
+    s, c = self.spec, self.config
+    shoulder = jnp.asarray(s.shoulder)
+    flange = jnp.concatenate([xy, jnp.reshape(site_z + grasps.FLANGE_ABOVE_SITE, (1,))])
+    excess = jnp.linalg.norm(flange - shoulder) - c.place_reach_comfort
+    room = jnp.maximum(jnp.minimum(size[0], size[1]) - s.obj_radius - c.place_edge_margin, 0.0)
+    toward = shoulder[:2] - xy
+    toward = toward / jnp.maximum(jnp.linalg.norm(toward), 1e-6)
+    return xy + jnp.clip(excess, 0.0, room) * toward
 
   # ---- API -------------------------------------------------------------------------------------
 

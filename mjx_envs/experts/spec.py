@@ -30,6 +30,7 @@ class TaskSpec:
   # World offset [3] from the target site's centre to where `On` wants the object's origin, for a
   # tilted site (`site_band_offset`); zeros for a level site or an object target.
   band_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+  obj_radius: float = 0.0  # the moved object's base radius (`ObjectModel.radius`) [m]
 
 
 # `On(object, site)` of a tilted site: aim the object's origin this far along the predicate's band
@@ -111,4 +112,5 @@ def task_spec(env, goal_index: int | None = None) -> TaskSpec:
     obj=obj, relation=relation, target=target, target_is_object=target_is_object,
     grasp=grasps.grasp_set(models[obj]), target_top=target_top,
     obstacles=obstacles.ObstacleTable.from_scene(scene, obj),
-    shoulder=shoulder_position(scene), target_key=key, band_offset=band)
+    shoulder=shoulder_position(scene), target_key=key, band_offset=band,
+    obj_radius=float(models[obj].radius))

@@ -143,6 +143,42 @@ def test_tilted_site_band_offset():
   np.testing.assert_allclose(spec.band_offset, off)
 
 
+def test_far_place_on_a_site_moves_towards_the_shoulder():
+  # Task 2: the cabinet top is ~0.78 m from the shoulder at the release, where the arm met its
+  # limits. The place moves towards the shoulder by the excess over `place_reach_comfort`, capped
+  # so that the bottle's origin stays inside the site (what `On` checks); a near site keeps its
+  # centre, and the result does not depend on the grasp height argument.
+  task = suites.get_suite(GOAL).tasks[2]
+  scene = suites.scene(GOAL, task)
+  spec = experts.task_spec(types.SimpleNamespace(problem=suites.problem(GOAL, task), scene=scene))
+  assert spec.relation == "On" and not spec.target_is_object and spec.obj_radius > 0.02
+  config = experts.ExpertConfig()
+  expert = scripted.ScriptedExpert(spec, config)
+  size = jnp.asarray(scene.sites[spec.target].size, jnp.float32)
+  shoulder = np.asarray(spec.shoulder)
+  room = float(min(size[0], size[1])) - spec.obj_radius - config.place_edge_margin
+  assert room > 0.03
+
+  def place(centre):
+    obs = {"privileged/goal_target_pos": jnp.asarray(centre, jnp.float32),
+           "privileged/goal_target_size": size}
+    xy, z = expert.place_target(obs, 0.0)
+    np.testing.assert_allclose(expert.place_target(obs, 0.05)[0], xy)
+    return np.asarray(xy), float(z)
+
+  far = np.array([0.03, -0.26, 1.12])  # the cabinet top, as the initial states place it
+  xy, z = place(far)
+  step = xy - far[:2]
+  to_shoulder = (shoulder[:2] - far[:2]) / np.linalg.norm(shoulder[:2] - far[:2])
+  np.testing.assert_allclose(step / np.linalg.norm(step), to_shoulder, atol=1e-5)
+  assert 0.03 < np.linalg.norm(step) <= room + 1e-6  # capped by the site
+  flange = np.array([*xy, z + float(spec.grasp.points[0, 2]) + grasps.FLANGE_ABOVE_SITE])
+  before = np.array([*far[:2], flange[2]])
+  assert np.linalg.norm(flange - shoulder) < np.linalg.norm(before - shoulder) - 0.03
+  near = np.array([-0.25, 0.0, 1.12])  # well within reach: the centre, unchanged
+  np.testing.assert_allclose(place(near)[0], near[:2], atol=1e-7)
+
+
 @pytest.fixture(scope="module")
 def kitchen():
   """LIBERO-Goal task 3's env (the kitchen all ten tasks share) and its first initial states."""
@@ -289,6 +325,38 @@ def _kitchen_obs(env, row, drawer_q=None, eef=None):
     obs["eef_pos"] = jnp.asarray(eef, jnp.float32)
     obs["eef_quat"] = jnp.array([1.0, 0.0, 0.0, 0.0])
   return obs, d
+
+
+def test_place_on_the_stove_rests_on_its_body():
+  # Task 1: the stove's cook region sits inside the stove's body (its face 1.8 cm below the body's
+  # top). The place height is the body's top (plus the hover), so `placed` can hold once the bowl
+  # stands there; the cabinet top, a site on its fixture's top face, keeps the face.
+  task = suites.get_suite(GOAL).tasks[1]
+  env = mjx_envs.load(f"{GOAL}/{task}", render_cameras=())
+  row = init_states.load(init_states.path_for(GOAL, task), env.scene.state_size)[0]
+  expert = experts.make_expert(env)
+  assert isinstance(expert, scripted.ScriptedExpert)
+  obs, _ = _kitchen_obs(env, row, eef=(-0.2, 0.0, 1.1))
+  site_top = float(obs["privileged/goal_target_pos"][2] + obs["privileged/goal_target_size"][2])
+  rows = np.asarray(expert.spec.obstacles.assemble(obs))
+  stove = [len(expert.spec.obstacles.objects) + i for i, p in enumerate(expert.spec.obstacles.parts)
+           if p.fixture == "flat_stove_1"]
+  body_top = float(rows[stove, 8].max())
+  assert 0.01 < body_top - site_top < scripted.SUPPORT_BAND
+  _, z = expert.place_target(obs, 0.0)
+  config = expert.config
+  np.testing.assert_allclose(float(z) + expert.spec.grasp.bottom_z, body_top + config.place_hover,
+                             atol=1e-5)
+  # The cabinet top (task 4): the face itself.
+  task4 = suites.get_suite(GOAL).tasks[4]
+  env4 = mjx_envs.load(f"{GOAL}/{task4}", render_cameras=())
+  expert4 = experts.make_expert(env4)
+  obs4, _ = _kitchen_obs(env4, init_states.load(init_states.path_for(GOAL, task4),
+                                                env4.scene.state_size)[0], eef=(-0.2, 0.0, 1.1))
+  face = float(obs4["privileged/goal_target_pos"][2] + obs4["privileged/goal_target_size"][2])
+  _, z4 = expert4.place_target(obs4, 0.0)
+  np.testing.assert_allclose(float(z4) + expert4.spec.grasp.bottom_z, face + config.place_hover,
+                             atol=1e-5)
 
 
 def _test_region_obs(env, rows, region):
