@@ -149,19 +149,19 @@ def test_far_place_on_a_site_moves_towards_the_shoulder():
   # so that the bottle's origin stays inside the site (what `On` checks); a near site keeps its
   # centre, and the result does not depend on the grasp height argument.
   task = suites.get_suite(GOAL).tasks[2]
-  scene = suites.scene(GOAL, task)
-  spec = experts.task_spec(types.SimpleNamespace(problem=suites.problem(GOAL, task), scene=scene))
+  env = mjx_envs.load(f"{GOAL}/{task}", render_cameras=())
+  expert = experts.make_expert(env)
+  spec, config = expert.spec, expert.config
   assert spec.relation == "On" and not spec.target_is_object and spec.obj_radius > 0.02
-  config = experts.ExpertConfig()
-  expert = scripted.ScriptedExpert(spec, config)
-  size = jnp.asarray(scene.sites[spec.target].size, jnp.float32)
+  size = jnp.asarray(env.scene.sites[spec.target].size, jnp.float32)
   shoulder = np.asarray(spec.shoulder)
   room = float(min(size[0], size[1])) - spec.obj_radius - config.place_edge_margin
   assert room > 0.03
+  row = init_states.load(init_states.path_for(GOAL, task), env.scene.state_size)[0]
+  base, _ = _kitchen_obs(env, row, eef=(-0.2, 0.0, 1.1))
 
-  def place(centre):
-    obs = {"privileged/goal_target_pos": jnp.asarray(centre, jnp.float32),
-           "privileged/goal_target_size": size}
+  def place(centre):  # the same scene, the site moved to `centre`
+    obs = {**base, "privileged/goal_target_pos": jnp.asarray(centre, jnp.float32)}
     xy, z = expert.place_target(obs, 0.0)
     np.testing.assert_allclose(expert.place_target(obs, 0.05)[0], xy)
     return np.asarray(xy), float(z)
