@@ -230,8 +230,9 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
     pads = (g + grasps.PAD_REACH * outward * u)[:, None]  # [K, 1, 2]
   else:
     pads = jnp.stack([g + grasps.PAD_REACH * u, g - grasps.PAD_REACH * u], 1)  # [K, 2, 2]
+  slide_pad = jnp.full(points.shape[:1], clearance_cap)  # no sliding part near: no extra cost
   if obstacles.shape[0] == 0:
-    clear = slide_pad = jnp.full(points.shape[:1], clearance_cap)
+    clear = slide_pad
   else:
     top = obstacles[:, 8]
     pad_bottom = points[:, 2] - grasps.PAD_HALF_HEIGHT  # [K]
@@ -246,8 +247,6 @@ def score_grasps(gs: grasps.GraspSet, points: jax.Array, axis_angles: jax.Array,
     clear = jnp.minimum(jnp.min(d_pad, -1), jnp.min(d_palm, -1))
     if sliding is not None and np.any(sliding):
       slide_pad = jnp.min(d_pad[:, np.asarray(sliding, bool)], -1)
-    else:
-      slide_pad = jnp.full(points.shape[:1], clearance_cap)
   # The hand turns to the wrapped yaw in [-pi/4, 3pi/4) (keeps joint 7 far from its limits);
   # the commanded rotation is the plain difference to the current yaw.
   turn = jnp.abs(grasps.hand_yaw_for_axis(axis_angles) - yaw_now)
